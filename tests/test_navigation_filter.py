@@ -92,7 +92,7 @@ def test_position_jump_is_rejected_and_reported():
                     pos_accuracy=0.02, jumps=[(20.0, 21.0, 3.0)])
     d = simulate_drive(cfg, seed=2)
     run = run_filter(d.t, d.records, NavConfig())
-    rej_t = np.array([r["t"] for r in run.rejected])
+    rej_t = np.array([r.t for r in run.rejected])
     assert len(rej_t) >= 9  # every 0.1 s measurement inside the 1 s jump
     assert np.all((rej_t >= 20.0) & (rej_t < 21.0))
     assert any("rejected" in p for p in run.problems)
@@ -142,7 +142,7 @@ def test_bad_navstat_records_are_not_used_but_coasted_through():
     rec["navstat"][500:1000] = 1
     rec["lat"][500:1000] += 1e-4  # garbage that would be 11 m off if it were used
     run = run_filter(d.t, rec, NavConfig())
-    used = np.array([i["record"] for i in run.innovations])
+    used = np.array([i.record for i in run.innovations])
     assert not np.any((used >= 500) & (used < 1000))
     assert any("navstat" in p for p in run.problems)
     assert np.abs(_pos_err_m(smoother_solution(run).pos, d.pos)).max() < 0.1
@@ -273,11 +273,19 @@ def test_attitude_aiding_only_for_point_sampled_records():
     d = simulate_drive(SimConfig(duration_s=10, accel_noise_sd=0.005, pos_white_sigma=0.02), seed=9)
     sync = np.arange(0, len(d.t), 10)
     run10 = run_filter(d.t[sync], d.records[sync], NavConfig())
-    assert len(run10.innovations[0]["innovation"]) == 6  # position + attitude
+    def kinds(run):
+        return [i.kind for i in run.innovations if i.record == run.innovations[0].record]
+
+    assert kinds(run10) == ["position", "attitude"]
+    assert run10.layout.n == 21
     run100 = run_filter(d.t, d.records, NavConfig())
-    assert len(run100.innovations[0]["innovation"]) == 3
+    assert kinds(run100) == ["position"]
+    assert run100.layout.n == 18
     off = run_filter(d.t[sync], d.records[sync], NavConfig(attitude_aiding="off", use_velocity=True))
-    assert len(off.innovations[0]["innovation"]) == 6  # position + velocity
+    assert kinds(off) == ["position", "velocity"]
+    assert off.layout.n == 18
+    plain = run_filter(d.t[sync], d.records[sync], NavConfig(filter_states="15"))
+    assert plain.layout.n == 15 and kinds(plain) == ["position", "attitude"]
     with pytest.raises(NavigationError, match="attitude_aiding"):
         run_filter(d.t, d.records, NavConfig(attitude_aiding="maybe"))
 

@@ -35,15 +35,15 @@ def test_oxts_jumps_are_rejected_and_do_not_reach_the_relative_poses(layout):
     jumps = (m.jump_times_ns - t0) * 1e-9
     assert len(jumps) >= 2
     run = run_filter(t, m.oxts_100hz, NavConfig())
-    rej = np.array([r["t"] for r in run.rejected])
+    rej = np.array([r.t for r in run.rejected])
     assert not np.any(rej < jumps.min())
     assert np.any((rej >= jumps.min()) & (rej < jumps.min() + 0.25))
     # within 3 s of a jump, no measurement whose OXTS error exceeds 1 m gets through (a persistent step is
     # accepted again later, once the INS uncertainty has grown: it is the OXTS solution's own new offset)
     err = np.hypot(m.oxts_pos_error_ned[:, 0], m.oxts_pos_error_ned[:, 1])
     for inn in run.innovations:
-        if inn["accepted"] and np.any((inn["t"] >= jumps) & (inn["t"] < jumps + 3.0)):
-            assert err[inn["record"]] < 1.0, inn
+        if inn.accepted and np.any((inn.t >= jumps) & (inn.t < jumps + 3.0)):
+            assert err[inn.record] < 1.0, inn
     t_scans = (m.scan_times_ns - t0) * 1e-9
     smo = poses_from_run(run, t_scans, "smoother")
     oxts = estimate_scan_poses(t, m.oxts_100hz, t_scans, "oxts", scan_records=m.oxts_scan)

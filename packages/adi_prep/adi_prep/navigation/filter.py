@@ -1,5 +1,8 @@
-"""Loosely-coupled INS/GNSS error-state Kalman filter in NED (15 navigation states + 3 states of the aiding
-position's time-correlated error) and its fixed-interval RTS smoother.
+"""Loosely-coupled INS/GNSS error-state Kalman filter in NED and its fixed-interval RTS smoother.
+
+State layouts (``StateLayout``): 15 navigation states (the paper's plain filter: OXTS errors white, in R); 18 =
+15 + 3 Gauss-Markov states of the OXTS position error (100 Hz input); 21 = 18 + 3 of the OXTS attitude error
+(10 Hz input with attitude aiding).
 
 Error state (reference.md §3, Groves ch. 14), all in SI units with the position scaled to metres:
 x = [dpsi (3, rad, NED attitude error), dv (3, m/s, NED), dp (3, m: north, east, up-height), b_a (3, m/s^2, FRD
@@ -25,6 +28,7 @@ through filterpy.kalman.KalmanFilter.update with z always a (dim_z, 1) column (r
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
@@ -47,6 +51,46 @@ DIM_X = 18
 #: with attitude aiding (10 Hz records), 3 more Gauss-Markov states: the OXTS attitude's own error
 GA = slice(18, 21)
 DIM_X_ATT = 21
+
+
+@dataclass(frozen=True)
+class StateLayout:
+    """Which error states a filter carries: the 15 navigation states, then optionally e_p (3) and e_a (3)."""
+
+    pos_error: bool = True  # e_p: Gauss-Markov OXTS position error states
+    att_error: bool = False  # e_a: Gauss-Markov OXTS attitude error states
+
+    @property
+    def n(self) -> int:
+        """Number of states: 15, 18 or 21."""
+        return DIM_NAV + 3 * self.pos_error + 3 * self.att_error
+
+    @property
+    def gm(self) -> slice | None:
+        """Slice of the OXTS position error states, or None."""
+        return slice(DIM_NAV, DIM_NAV + 3) if self.pos_error else None
+
+    @property
+    def ga(self) -> slice | None:
+        """Slice of the OXTS attitude error states, or None."""
+        start = DIM_NAV + 3 * self.pos_error
+        return slice(start, start + 3) if self.att_error else None
+
+    @property
+    def index(self) -> np.ndarray:
+        """Indices of this layout's states in the full 21-state vector (for selecting F blocks)."""
+        parts = [np.arange(DIM_NAV)]
+        if self.pos_error:
+            parts.append(np.arange(GM.start, GM.stop))
+        if self.att_error:
+            parts.append(np.arange(GA.start, GA.stop))
+        return np.concatenate(parts)
+
+    def describe(self) -> str:
+        """E.g. '21 states: 15 navigation + 3 OXTS position error + 3 OXTS attitude error'."""
+        extra = [name for on, name in ((self.pos_error, "3 OXTS position error"),
+                                       (self.att_error, "3 OXTS attitude error")) if on]
+        return f"{self.n} states: " + " + ".join(["15 navigation"] + extra)
 
 
 def position_scale(L: np.ndarray, h: np.ndarray) -> np.ndarray:
@@ -117,8 +161,8 @@ def error_state_F(L: np.ndarray, h: np.ndarray, v_ned: np.ndarray, C_b_n: np.nda
         F[:, BA, BA] = -np.eye(3) / tau_bias_a
     if tau_bias_g:
         F[:, BG, BG] = -np.eye(3) / tau_bias_g
-    if tau_meas:
-        F[:, GM, GM] = -np.eye(3) / tau_meas
+    if tau_meas is not None:
+        F[:, GM, GM] = -np.diag(1.0 / np.broadcast_to(np.asarray(tau_meas, dtype=float), (3,)))
     s = position_scale(L, h)
     F[:, POS, :] *= s[:, :, None]
     F[:, :, POS] /= s[:, None, :]
@@ -159,9 +203,11 @@ def _slow_F(L: float, h: float, vn: float, ve: float, vd: float) -> np.ndarray:
 
 def error_state_F_segment(L: float, h: float, v_ned: np.ndarray, C_b_n: np.ndarray, f_ib_b: np.ndarray,
                           tau_bias_a: float | None = None, tau_bias_g: float | None = None,
-                          tau_meas: float | None = None, tau_att_meas: float | None = None) -> np.ndarray:
+                          tau_meas: float | np.ndarray | None = None, tau_att_meas: float | None = None
+                          ) -> np.ndarray:
     """error_state_F for the epochs of one short segment (N, 18, 18), cheaper; (N, 21, 21) with tau_att_meas.
 
+    tau_meas: correlation time(s) of the OXTS position error states (scalar or one per axis);
     tau_att_meas: correlation time of the OXTS attitude error states (GA block -I/tau), when they are carried.
 
     The position/velocity-dependent blocks (terms of order v/R, omega_ie, g/r: relative change below 1e-3 over a
@@ -185,24 +231,31 @@ def error_state_F_segment(L: float, h: float, v_ned: np.ndarray, C_b_n: np.ndarr
         F[:, BA, BA] = -np.eye(3) / tau_bias_a
     if tau_bias_g:
         F[:, BG, BG] = -np.eye(3) / tau_bias_g
-    if tau_meas:
-        F[:, GM, GM] = -np.eye(3) / tau_meas
+    if tau_meas is not None:
+        F[:, GM, GM] = -np.diag(1.0 / np.broadcast_to(np.asarray(tau_meas, dtype=float), (3,)))
     return F
 
 
-def discretize(F: np.ndarray, tau: np.ndarray, q_psd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def discretize(F: np.ndarray, tau: np.ndarray, q_psd: np.ndarray,
+               q_extra: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """First-order Phi = I + F tau and Q = (Phi Q' Phi^T + Q')/2 with Q' = diag(q_psd) tau (Groves eq. 14.8x).
 
-    q_psd (18,) or per epoch (N, 18): noise PSDs [S_rg x3, S_ra x3, 0 x3, S_bad x3, S_bgd x3, 2 sigma_p^2 / T_c x3];
-    returns (N, 18, 18) Phi and Q.
+    q_psd (nx,) or per epoch (N, nx): noise PSDs [S_rg x3, S_ra x3, 0 x3, S_bad x3, S_bgd x3, then the OXTS error
+    states' 2 sigma^2 / T_c]; q_extra (N, nx, nx), optional: full per-step noise covariances added to Q' (the
+    IMU point-sampling error rotated from body to navigation axes). Returns (N, nx, nx) Phi and Q.
     """
     tau = np.asarray(tau, dtype=float).reshape(-1)
     nx = F.shape[-1]
     Phi = F * tau[:, None, None] + np.eye(nx)
     q = np.asarray(q_psd, dtype=float)
     qd = (q if q.ndim == 2 else q[None, :]) * tau[:, None]
-    Q = 0.5 * (Phi * qd[:, None, :] @ np.swapaxes(Phi, -1, -2))
-    Q[:, np.arange(nx), np.arange(nx)] += 0.5 * qd
+    if q_extra is None:
+        Q = 0.5 * (Phi * qd[:, None, :] @ np.swapaxes(Phi, -1, -2))
+        Q[:, np.arange(nx), np.arange(nx)] += 0.5 * qd
+        return Phi, Q
+    Qp = np.array(q_extra, dtype=float, copy=True)
+    Qp[:, np.arange(nx), np.arange(nx)] += qd
+    Q = 0.5 * (Phi @ Qp @ np.swapaxes(Phi, -1, -2) + Qp)
     return Phi, Q
 
 

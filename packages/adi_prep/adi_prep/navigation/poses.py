@@ -48,8 +48,8 @@ class PoseResult:
     source: str
     loop: str
     origin: tuple[float, float, float]  # lat0, lon0 (deg), alt0 (m) of the world frame
-    innovations: list[dict] = field(default_factory=list)
-    rejected: list[dict] = field(default_factory=list)
+    innovations: list = field(default_factory=list)  # ins_gnss.Innovation records
+    rejected: list = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
     accel_bias: np.ndarray | None = None  # (3,) final estimate, KITTI body axes (m/s^2)
     gyro_bias: np.ndarray | None = None  # (3,) rad/s

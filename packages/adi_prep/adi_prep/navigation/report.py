@@ -35,11 +35,12 @@ def innovation_stats(res: PoseResult) -> dict:
     inn = res.innovations
     if not inn:
         return {"count": 0}
-    y = np.array([i["innovation"][:3] for i in inn])
-    s = np.sqrt(np.array([i["S_diag"][:3] for i in inn]))
-    d2 = np.array([i["d2"] for i in inn])
-    dims = np.array([len(i["innovation"]) for i in inn])
-    acc = np.array([i["accepted"] for i in inn])
+    pos = [i for i in inn if i.kind == "position"]
+    y = np.array([i.y for i in pos])
+    s = np.sqrt(np.array([i.S_diag for i in pos]))
+    d2 = np.array([i.d2 for i in inn])
+    dims = np.array([i.dim for i in inn])
+    acc = np.array([i.accepted for i in inn])
     return {
         "count": len(inn),
         "accepted": int(acc.sum()),
@@ -119,10 +120,11 @@ def _plots(out: Path, results: dict[str, PoseResult], gt: np.ndarray | None) -> 
     runs = [r for r in results.values() if r.innovations]
     if runs:
         r = runs[0]
-        ti = np.array([i["t"] for i in r.innovations])
-        y = np.array([i["innovation"][:3] for i in r.innovations])
-        s = np.sqrt(np.array([i["S_diag"][:3] for i in r.innovations]))
-        acc = np.array([i["accepted"] for i in r.innovations])
+        pos = [i for i in r.innovations if i.kind == "position"]
+        ti = np.array([i.t for i in pos])
+        y = np.array([i.y for i in pos])
+        s = np.sqrt(np.array([i.S_diag for i in pos]))
+        acc = np.array([i.accepted for i in pos])
         fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
         for j, axis in enumerate(("north", "east", "up")):
             axes[j].plot(ti, y[:, j] * 100, lw=0.7, label="innovation")
@@ -149,7 +151,9 @@ def write_pose_report(out: str | Path, results: dict[str, PoseResult], gt_poses:
     out.mkdir(parents=True, exist_ok=True)
     data: dict = {"title": title, "inputs": inputs, "sources": {}}
     for name, r in results.items():
-        entry: dict = {"loop": r.loop, "problems": r.problems, "rejected": r.rejected,
+        entry: dict = {"loop": r.loop, "problems": r.problems,
+                       "rejected": [{"t": i.t, "record": i.record, "kind": i.kind, "d2": i.d2,
+                                     "innovation": float(np.linalg.norm(i.y))} for i in r.rejected],
                        "innovations": innovation_stats(r)}
         if r.accel_bias is not None:
             entry["accel_bias"] = r.accel_bias.tolist()
@@ -190,7 +194,7 @@ def write_pose_report(out: str | Path, results: dict[str, PoseResult], gt_poses:
                          " rad/s")
         for rj in e["rejected"][:50]:
             lines.append(f"- rejected measurement at t={rj['t']:.3f} s (record {rj['record']}): "
-                         f"|innovation| {rj['innovation_m']:.3f} m, d2 {rj['d2']:.1f}")
+                         f"{rj['kind']}, |innovation| {rj['innovation']:.4g}, d2 {rj['d2']:.1f}")
         if len(e["rejected"]) > 50:
             lines.append(f"- ... {len(e['rejected']) - 50} more")
         for p in e["problems"]:
