@@ -8,6 +8,7 @@ from roadseg_cli.adi_prep_cmds import (
     inspect_cmd,
     kitti_cmd,
     poses_cmd,
+    poses_fleet_cmd,
     road_cmd,
     synth_cmd,
 )
@@ -22,6 +23,7 @@ def main() -> None:
 main.add_command(synth_cmd.synth)
 main.add_command(inspect_cmd.inspect)
 main.add_command(poses_cmd.poses)
+main.add_command(poses_fleet_cmd.poses_fleet)
 main.add_command(kitti_cmd.kitti)
 main.add_command(road_cmd.road)
 main.add_command(cityscapes_cmd.cityscapes)

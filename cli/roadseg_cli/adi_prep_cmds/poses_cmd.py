@@ -31,14 +31,17 @@ def _write_atomic(path: Path, write) -> None:
               help="Closed loop feeds the estimated errors back into the INS; open loop (the 3MT paper) does not.")
 @click.option("--rate", type=click.Choice(["auto", "100", "10"]), default="auto", show_default=True,
               help="OXTS input: auto = the 100 Hz extract when the drive has one, else the 10 Hz synced records.")
+@click.option("--filter-states", type=click.Choice(["auto", "15"]), default="auto", show_default=True,
+              help="auto: OXTS errors as Gauss-Markov states (18 at 100 Hz, 21 at 10 Hz); 15: the paper's plain "
+                   "filter (OXTS errors white, in R).")
 @click.option("--velocity/--no-velocity", default=False, show_default=True,
               help="Also use the OXTS velocity as a measurement.")
 @click.option("--cov", "cov_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the 6x6 pose covariances (36 numbers a line: E, N, U m then rotation rad).")
 @click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Write report.md/.json and PNG plots comparing all three sources (vs ground truth if present).")
-def poses(drive_dir: Path, out: Path, source: str, loop: str, rate: str, velocity: bool, cov_path: Path | None,
-          report_dir: Path | None) -> None:
+def poses(drive_dir: Path, out: Path, source: str, loop: str, rate: str, filter_states: str, velocity: bool,
+          cov_path: Path | None, report_dir: Path | None) -> None:
     """Estimate the IMU pose of every scan of a KITTI (or synthetic KITTI) raw drive and write it as text."""
     import numpy as np
     from adi_prep.navigation.ins_gnss import NavConfig, NavigationError, run_filter
@@ -53,7 +56,7 @@ def poses(drive_dir: Path, out: Path, source: str, loop: str, rate: str, velocit
         raise click.ClickException(f"{drive_dir}: not a raw drive (no oxts/ folder)")
     if not out.parent.is_dir():
         raise click.ClickException(f"{out.parent}: output folder does not exist")
-    cfg = NavConfig(loop=loop, use_velocity=velocity)
+    cfg = NavConfig(loop=loop, use_velocity=velocity, filter_states=filter_states)
     try:
         drive = RawDrive(drive_dir)
         inp = drive_inputs(drive, prefer_extract=rate != "10")

@@ -1,0 +1,54 @@
+"""The filter and smoother on real KITTI OXTS (drives unpacked from ../shared/kitti_oxts_real.tar.xz).
+
+Thresholds are the navigation-on-real-data issue's acceptance criteria, per drive: mean NIS per dimension in
+[0.3, 3], no OXTS step declared where OXTS moves as its own velocity says (to 0.5 m), smoother attitude within
+0.5 deg of the OXTS attitude (RT3003: 0.03-0.1 deg).
+"""
+
+from __future__ import annotations
+
+import tarfile
+from pathlib import Path
+
+import pytest
+
+from adi_prep.navigation.fleet import drive_row, find_drives
+from adi_prep.navigation.ins_gnss import NavConfig
+
+ARCHIVE = Path(__file__).resolve().parents[1].parent / "shared" / "kitti_oxts_real.tar.xz"
+# a moving urban drive, a long odometry-sequence drive (2 min cut from it is not possible: whole drive), a
+# standstill campus drive and a drive with a real OXTS glide of 2.6 m at standstill (RTK fix acquired)
+DRIVES = ["2011_09_30_drive_0016_sync", "2011_10_03_drive_0047_sync", "2011_09_28_drive_0001_sync",
+          "2011_09_28_drive_0039_sync"]
+
+
+@pytest.fixture(scope="module")
+def real_root(tmp_path_factory) -> Path:
+    if not ARCHIVE.exists():
+        pytest.skip(f"{ARCHIVE} not present")
+    out = tmp_path_factory.mktemp("oxts_real")
+    with tarfile.open(ARCHIVE) as tar:
+        members = [m for m in tar.getmembers() if any(f"/{d}/" in m.name for d in DRIVES)]
+        tar.extractall(out, members=members, filter="data")
+    return out
+
+
+@pytest.mark.parametrize("name", DRIVES)
+def test_real_drive_is_consistent_and_stays_on_the_oxts_attitude(real_root, name):
+    drive = next(d for d in find_drives(real_root) if d.name == name)
+    row = drive_row(drive, NavConfig())
+    assert row.states == 21
+    assert 0.3 <= row.mean_nis_per_dim <= 3.0, row
+    assert row.max_att_departure_deg <= 0.5, row
+    if row.oxts_unexplained_m <= 0.5:
+        assert row.steps == 0, row
+        assert row.max_horizontal_over_accuracy <= 3.0, row
+    else:  # the 2.6 m glide at standstill is a step of the OXTS error, not motion
+        assert row.steps >= 1, row
+
+
+def test_paper_15_state_filter_runs_on_the_same_drive(real_root):
+    drive = next(d for d in find_drives(real_root) if d.name == DRIVES[0])
+    row = drive_row(drive, NavConfig(filter_states="15"))
+    assert row.states == 15
+    assert row.max_att_departure_deg <= 0.5, row
