@@ -11,7 +11,6 @@ import tarfile
 from pathlib import Path
 
 import pytest
-
 from adi_prep.navigation.fleet import drive_row, find_drives
 from adi_prep.navigation.ins_gnss import NavConfig
 

@@ -76,6 +76,11 @@ class NavConfig:
     # than oxts_jump_m + oxts_jump_m_per_s x span (real records, one 0.1 s step: 1-10 mm)
     oxts_jump_m: float = 0.1
     oxts_jump_m_per_s: float = 0.02
+    # covariance matching of the white OXTS position / attitude noise per drive (10 Hz input; ins_gnss.run_filter)
+    adaptive_noise: bool = True
+    adaptive_passes: int = 2
+    adaptive_max_scale: float = 10.0  # largest factor (the floor is 0.01); 10: heading white up to 0.03 deg
+    adaptive_window_s: float = 30.0
     good_navstat: tuple[int, ...] = (4,)
     imu_average: str = "auto"
     hole_factor: float = 3.0
@@ -146,6 +151,7 @@ class Innovation:
     d2: float
     accepted: bool
     action: str  # 'update' | 'rejected' | 'step' | 'reconverged'
+    R_diag: np.ndarray | None = None  # the white measurement noise used
 
     @property
     def dim(self) -> int:
@@ -199,6 +205,7 @@ class FilterRun:
     source: str = "OXTS"
     steps: list[OxtsStep] = field(default_factory=list)
     reconvergences: list[Reconvergence] = field(default_factory=list)
+    noise_scale: tuple[np.ndarray, np.ndarray] | None = None  # (N, 3) position and attitude factors per record
 
     @property
     def rejected(self) -> list[Innovation]:

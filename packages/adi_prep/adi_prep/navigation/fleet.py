@@ -87,6 +87,8 @@ def summarise(rows: list[DriveRow]) -> dict:
         "att_departure_p90_deg": float(np.percentile(att, 90)), "att_departure_max_deg": float(att.max()),
         "horizontal_within_3x_accuracy_fraction": float(np.mean(hor <= 3.0)),
         "drives_oxts_consistent_0.5m": len(clean),
+        "horizontal_within_3x_accuracy_on_consistent_drives": float(np.mean(
+            [r.max_horizontal_over_accuracy <= 3.0 for r in clean])) if clean else float("nan"),
         "steps_on_consistent_drives": int(sum(r.steps for r in clean)),
         "steps_total": int(sum(r.steps for r in ok)), "reconvergences_total": int(sum(r.reconvergences for r in ok)),
     }

@@ -139,10 +139,13 @@ class FilterInputs:
     df: np.ndarray  # (M-1, 3) change of the sampled specific force
     interp_step: np.ndarray  # (M-1,) bool: the step uses IMU values interpolated across a hole
     config: NavConfig  # the configuration in force for this input rate (NavConfig.for_input)
+    scale_pos: np.ndarray  # (N, 3) per record: factor on the OXTS position error model (adaptive passes)
+    scale_att: np.ndarray  # (N, 3) per record: factor on the white OXTS attitude noise
     problems: list[str] = field(default_factory=list)
 
 
-def prepare_inputs(t: np.ndarray, rec: np.ndarray, cfg: NavConfig, source: str) -> FilterInputs:
+def prepare_inputs(t: np.ndarray, rec: np.ndarray, cfg: NavConfig, source: str,
+                   scales: tuple[np.ndarray, np.ndarray] | None = None) -> FilterInputs:
     """Epoch cleaning, IMU averaging, measurements and the measurement epochs (at least aid_interval apart)."""
     f_all, w_all, problems = imu_from_records(rec, source)
     ep = clean_epochs(t, f_all, w_all, cfg.hole_factor, source)
@@ -169,7 +172,9 @@ def prepare_inputs(t: np.ndarray, rec: np.ndarray, cfg: NavConfig, source: str) 
             last_t = ep.t[k]
     interp_step = (ep.record[1:] < 0) | (ep.record[:-1] < 0)
     return FilterInputs(ep, f_avg, w_avg, point_samples, meas, is_meas, layout, use_att,
-                        np.diff(ep.w_b, axis=0), np.diff(ep.f_b, axis=0), interp_step, cfg, problems)
+                        np.diff(ep.w_b, axis=0), np.diff(ep.f_b, axis=0), interp_step, cfg,
+                        *(scales if scales is not None else (np.ones((len(rec), 3)), np.ones((len(rec), 3)))),
+                        problems)
 
 
 def initial_covariance(inp: FilterInputs, cfg: NavConfig, r0: int) -> np.ndarray:
@@ -196,12 +201,12 @@ def initial_covariance(inp: FilterInputs, cfg: NavConfig, r0: int) -> np.ndarray
 
 
 def segment_noise(inp: FilterInputs, cfg: NavConfig, a: int, b: int, sig_now: float, v_seg: np.ndarray,
-                  c_seg: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+                  c_seg: np.ndarray, scale_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
     """Diagonal PSDs (nx,) and optional full per-step covariances (b-a, nx, nx) of the IMU sampling error."""
     lay = inp.layout
     psd = [cfg.sensor_psd()]
     if lay.gm is not None:
-        psd.append(cfg.pos_error_psd(sig_now))
+        psd.append(cfg.pos_error_psd(sig_now) * scale_pos)
     if lay.ga is not None:
         psd.append(2.0 * np.asarray(cfg.att_sigma_rad, dtype=float) ** 2 / cfg.att_corr_time_s)
     q_psd = np.concatenate(psd)
@@ -228,6 +233,7 @@ class _Pass:
     P: np.ndarray
     b_hat: np.ndarray  # (6,) accel, gyro bias removed from the IMU by the nominal solution
     sig_now: float
+    scale_pos: np.ndarray  # (3,) factor on the OXTS position error model over the current segment
     last_ok: dict[str, int]  # kind -> record index (position in time order) of the last accepted update
     first_reject_t: dict[str, float | None]
 
@@ -251,9 +257,9 @@ def measurement_groups(inp: FilterInputs, cfg: NavConfig, r: int, pos: np.ndarra
     sig = cfg.pos_error_sigma(float(meas.pos_sigma[r]))
     if lay.gm is not None:
         H_pos[:, lay.gm] = np.eye(3)
-        R_pos = np.full(3, cfg.pos_white_sigma**2)
+        R_pos = np.full(3, cfg.pos_white_sigma**2) * inp.scale_pos[r]
     else:  # the whole OXTS position error is white
-        R_pos = sig**2 + cfg.pos_white_sigma**2
+        R_pos = (sig**2 + cfg.pos_white_sigma**2) * inp.scale_pos[r]
     z_pos = (meas.pos[r] - pos) * _scale(float(pos[0]), float(pos[2]))
     groups = [_Group("position", z_pos, H_pos, R_pos)]
     if inp.use_att and np.all(np.isfinite(meas.C_b_n[r])):
@@ -265,6 +271,7 @@ def measurement_groups(inp: FilterInputs, cfg: NavConfig, r: int, pos: np.ndarra
             H_att[:, lay.ga] = -np.eye(3)  # z = dpsi_ins - e_a + white
         else:
             R_att = R_att + np.asarray(cfg.att_sigma_rad, dtype=float) ** 2
+        R_att = R_att * inp.scale_att[r]
         z_att = 0.5 * np.array([D[2, 1] - D[1, 2], D[0, 2] - D[2, 0], D[1, 0] - D[0, 1]])
         groups.append(_Group("attitude", z_att, H_att, R_att))
     if cfg.use_velocity and np.all(np.isfinite(meas.vel[r])):
@@ -337,7 +344,8 @@ def gate_groups(inp: FilterInputs, cfg: NavConfig, st: _Pass, groups: list[_Grou
         if action != "rejected":
             st.first_reject_t[g.kind] = None
             st.last_ok[g.kind] = rank
-        infos.append(Innovation(t_k, r, g.kind, y.copy(), np.diag(S).copy(), d2, action != "rejected", action))
+        infos.append(Innovation(t_k, r, g.kind, y.copy(), np.diag(S).copy(), d2, action != "rejected", action,
+                                g.R_diag.copy()))
     return infos
 
 
@@ -357,7 +365,7 @@ def _propagate(inp: FilterInputs, cfg: NavConfig, st: _Pass, a: int, b: int, out
                               tau_att_meas=cfg.att_corr_time_s if lay.att_error else None)
     if lay.n != F.shape[-1]:  # a layout without e_p (or e_a) selects its blocks from the full F
         F = F[:, lay.index][:, :, lay.index] if F.shape[-1] == 21 else F[:, :lay.n, :lay.n]
-    q_psd, q_extra = segment_noise(inp, cfg, a, b, st.sig_now, v_seg, c_seg)
+    q_psd, q_extra = segment_noise(inp, cfg, a, b, st.sig_now, v_seg, c_seg, st.scale_pos)
     Phi, Q = discretize(F, tau, q_psd, q_extra)
     out["Phi"][a:b] = Phi
     out["Q"][a:b] = Q
@@ -434,12 +442,65 @@ def _summarise(run_problems: list[str], infos: list[Innovation], steps: list[Oxt
                             "m): re-converged by inflating its covariance (not an OXTS step)")
 
 
+def measurement_noise_scales(run: FilterRun, t_rec: np.ndarray, scales: tuple[np.ndarray, np.ndarray],
+                             window_s: float, floor: float = 0.01, cap: float = 10.0
+                             ) -> tuple[np.ndarray, np.ndarray]:
+    """Windowed covariance matching (Mehra 1970) of the OXTS error model to a drive's accepted innovations.
+
+    For each record, over the accepted innovations within +-window_s/2 (the whole drive when fewer than 20):
+    attitude, the factor on the white R with R_hat = mean(y^2) - mean(H P H^T); position, one factor on the whole
+    OXTS position error (white R and wander PSD), lambda = mean(y^2) / mean(S), applied to the current one.
+    t_rec (N,) record times; scales: the current (N, 3) factors (position, attitude). Clipped to [floor, cap].
+    """
+    out = []
+    for kind, current in (("position", scales[0]), ("attitude", scales[1])):
+        inn = [i for i in run.innovations if i.kind == kind and i.action == "update"]
+        if len(inn) < 20:
+            out.append(current)
+            continue
+        ti = np.array([i.t for i in inn])
+        cum = {k: np.vstack([np.zeros((1, 3)), np.cumsum(v, axis=0)]) for k, v in (
+            ("y2", np.array([i.y**2 for i in inn])), ("S", np.array([i.S_diag for i in inn])),
+            ("R", np.array([i.R_diag for i in inn])))}
+        lo = np.searchsorted(ti, t_rec - 0.5 * window_s, side="left")
+        hi = np.searchsorted(ti, t_rec + 0.5 * window_s, side="right")
+        few = hi - lo < 20
+        lo[few], hi[few] = 0, len(ti)
+        n = (hi - lo)[:, None]
+        m = {k: (c[hi] - c[lo]) / n for k, c in cum.items()}
+        if kind == "position":
+            ratio = m["y2"] / m["S"]
+        else:
+            ratio = np.maximum(m["y2"] - (m["S"] - m["R"]), floor * m["R"]) / m["R"]
+        out.append(np.clip(current * ratio, floor, cap))
+    return out[0], out[1]
+
+
 def run_filter(t: np.ndarray, rec: np.ndarray, cfg: NavConfig | None = None, source: str = "OXTS") -> FilterRun:
     """Forward error-state filter over OXTS records rec (N,) at times t (N,) seconds; see module docstring.
 
-    15, 18 or 21 states (module docstring, ``FilterRun.layout``).
+    15, 18 or 21 states (module docstring, ``FilterRun.layout``). With ``adaptive_noise`` (10 Hz input) the OXTS
+    error model (position: white and wander; attitude: white) is matched to the drive's own innovations over a
+    sliding window (measurement_noise_scales) in ``adaptive_passes`` extra passes: the OXTS jitter varies
+    500-fold between real drives (heading at standstill: 4e-9 to 2e-6 rad^2 per record) and within long ones,
+    and the records carry no attitude accuracy. The factors are in ``FilterRun.noise_scale``.
     """
-    inp = prepare_inputs(t, rec, cfg or NavConfig(), source)
+    cfg = cfg or NavConfig()
+    run = _forward_pass(t, rec, cfg, source)
+    if not (cfg.adaptive_noise and run.epochs.t.size > 1 and np.median(np.diff(run.epochs.t)) > 0.02):
+        return run
+    t_rec = np.asarray(t, dtype=float)
+    scales = (np.ones((len(rec), 3)), np.ones((len(rec), 3)))
+    for _ in range(cfg.adaptive_passes):
+        scales = measurement_noise_scales(run, t_rec, scales, cfg.adaptive_window_s, cap=cfg.adaptive_max_scale)
+        run = _forward_pass(t, rec, cfg, source, scales)
+    return run
+
+
+def _forward_pass(t: np.ndarray, rec: np.ndarray, cfg: NavConfig, source: str,
+                  scales: tuple[np.ndarray, np.ndarray] | None = None) -> FilterRun:
+    """One forward pass of the filter with a fixed configuration and per-record noise factors."""
+    inp = prepare_inputs(t, rec, cfg, source, scales)
     cfg = inp.config
     ep, lay, meas = inp.epochs, inp.layout, inp.meas
     M, nx = len(ep.t), lay.n
@@ -458,7 +519,7 @@ def run_filter(t: np.ndarray, rec: np.ndarray, cfg: NavConfig | None = None, sou
     out["att"][0] = C_b_n_from_kitti_euler(float(first["roll"]), float(first["pitch"]), float(first["yaw"]))
     P0 = initial_covariance(inp, cfg, r0)
     out["P_post"][0] = P0
-    st = _Pass(np.zeros(nx), P0.copy(), np.zeros(6), float(meas.pos_sigma[r0]), {}, {})
+    st = _Pass(np.zeros(nx), P0.copy(), np.zeros(6), float(meas.pos_sigma[r0]), inp.scale_pos[r0].copy(), {}, {})
     # jump flags in record time order: rank of each kept record, cumulative jump counts per kind
     kept = ep.record[ep.record >= 0]
     rank_of = np.full(len(rec), -1)
@@ -477,6 +538,7 @@ def run_filter(t: np.ndarray, rec: np.ndarray, cfg: NavConfig | None = None, sou
         ra = ep.record[a]
         if ra >= 0 and meas.usable[ra]:
             st.sig_now = float(meas.pos_sigma[ra])
+            st.scale_pos = inp.scale_pos[ra]
         _propagate(inp, cfg, st, a, b, out)
         if not inp.is_meas[b]:
             continue
@@ -490,7 +552,7 @@ def run_filter(t: np.ndarray, rec: np.ndarray, cfg: NavConfig | None = None, sou
     return FilterRun(ep, cfg, lay, out["pos"], out["vel"], out["att"], out["bias"], out["x_post"], out["P_post"],
                      out["x_prior"], out["Phi"], out["Q"], out["corrections"],
                      np.asarray(out["upd_idx"], dtype=np.int64), np.asarray(out["upd_P"]).reshape(-1, nx, nx),
-                     infos, problems, source, steps, reconv)
+                     infos, problems, source, steps, reconv, (inp.scale_pos, inp.scale_att))
 
 
 def _correct_all(run: FilterRun, dx: np.ndarray, P: np.ndarray) -> NavSolution:
