@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from adi_prep.navigation.filter import ATT, DIM_X, POS
+from adi_prep.navigation.filter import ATT, DIM_NAV, POS
 from adi_prep.navigation.frames import (
     C_b_n_from_kitti_euler,
     C_enu_flu_from_C_b_n,
@@ -152,8 +152,8 @@ def rpe_stats(T_est: np.ndarray, T_true: np.ndarray, lags: tuple[int, ...] = (1,
     return out
 
 
-#: error-state (DIM_X) -> pose covariance (6): world ENU translation, then ENU rotation (NED psi -> ENU)
-_J = np.zeros((6, DIM_X))
+#: navigation error states (15) -> pose covariance (6): world ENU translation, then ENU rotation (NED psi -> ENU)
+_J = np.zeros((6, DIM_NAV))
 _J[0, POS.start + 1] = 1.0  # east
 _J[1, POS.start + 0] = 1.0  # north
 _J[2, POS.start + 2] = 1.0  # up (height)
@@ -238,7 +238,7 @@ def poses_from_run(run: FilterRun, t_scans: np.ndarray, source: str = "smoother"
         origin = (float(lat0[0]), float(lon0[0]), float(alt0[0]))
     T_ep = world_poses(sol.pos, sol.C_b_n, origin)
     T = interpolate_poses(t_ep, T_ep, t_scans, MAX_EXTRAPOLATION_S)
-    cov = _J @ sol.P[near][:, :DIM_X, :DIM_X] @ _J.T
+    cov = _J @ sol.P[near][:, :DIM_NAV, :DIM_NAV] @ _J.T
     bias = sol.bias[-1]
     ba = bias[:3] * np.array([1.0, -1.0, -1.0])
     bg = bias[3:] * np.array([1.0, -1.0, -1.0])
