@@ -7,6 +7,7 @@ normals, labels and road plane are checked against the truth, not against the co
 from __future__ import annotations
 
 import json
+import math
 import shutil
 
 import cv2
@@ -114,7 +115,8 @@ def test_full_resolution_cache_matches_the_truth(city_root, caches):
             v, u = np.nonzero((label == 1) & (z_true > 0) & (z_true < 15))
             z = z_true[v, u]
             pts = np.stack([(u - P2[0, 2]) * z / P2[0, 0], (v - P2[1, 2]) * z / P2[1, 1], z], axis=-1)
-            assert np.abs(pts @ Tr[:3, :3].T[:, 1] + Tr[1, 3]).max() < 0.3  # camber, slopes and body pitch
+            # camber, slopes and body pitch, + the body vibration (0.03 deg at 15 m)
+            assert np.abs(pts @ Tr[:3, :3].T[:, 1] + Tr[1, 3]).max() < 0.3 + 15.0 * math.radians(0.03)
             # ADI: low on the road, high on building facades (label id 11)
             adi = f["adi"][i][..., 0].astype(np.float64)
             bld = (read_label_ids(frame.label_path) == 11) & ok

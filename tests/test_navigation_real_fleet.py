@@ -15,10 +15,12 @@ from adi_prep.navigation.fleet import drive_row, find_drives
 from adi_prep.navigation.ins_gnss import NavConfig
 
 ARCHIVE = Path(__file__).resolve().parents[1].parent / "shared" / "kitti_oxts_real.tar.xz"
-# a moving urban drive, a long odometry-sequence drive (2 min cut from it is not possible: whole drive), a
-# standstill campus drive and a drive with a real OXTS glide of 2.6 m at standstill (RTK fix acquired)
+# moving urban drives, a standstill campus drive, standstill drives whose OXTS heading jitters (the worst
+# attitude departure and NIS of the fleet before the per-drive adaptation) and a drive with a real OXTS glide of
+# 2.6 m at standstill (RTK fix acquired)
 DRIVES = ["2011_09_30_drive_0016_sync", "2011_10_03_drive_0047_sync", "2011_09_28_drive_0001_sync",
-          "2011_09_28_drive_0039_sync"]
+          "2011_09_28_drive_0138_sync", "2011_09_28_drive_0220_sync", "2011_09_28_drive_0039_sync",
+          "2011_09_28_drive_0016_sync"]
 
 
 @pytest.fixture(scope="module")
@@ -51,3 +53,13 @@ def test_paper_15_state_filter_runs_on_the_same_drive(real_root):
     row = drive_row(drive, NavConfig(filter_states="15"))
     assert row.states == 15
     assert row.max_att_departure_deg <= 0.5, row
+
+
+def test_without_the_per_drive_adaptation_a_quiet_standstill_drive_is_inconsistent(real_root):
+    """The fixed model cannot fit the 500-fold range of OXTS jitter (this RTK standstill drive moves 1 mm per
+    record): what the covariance matching is for."""
+    drive = next(d for d in find_drives(real_root) if d.name == "2011_09_28_drive_0016_sync")
+    fixed = drive_row(drive, NavConfig(adaptive_noise=False))
+    adaptive = drive_row(drive, NavConfig())
+    assert not 0.3 <= fixed.mean_nis_per_dim <= 3.0, fixed
+    assert 0.3 <= adaptive.mean_nis_per_dim <= 3.0, adaptive

@@ -77,3 +77,34 @@ def test_irregular_synthetic_timestamps_holes_and_repeats(layout):
     assert in_hole.any() and clean.sum() > 200
     assert te[clean].max() < 0.01 and re[clean].max() < 0.005
     assert te.max() < 0.05 and re.max() < 0.2
+
+
+def test_ten_hz_synced_records_alias_like_the_real_ones_and_the_smoother_still_wins(layout):
+    """The synthetic body vibrates above the 5 Hz Nyquist rate of the synced records, so their sampling residual
+    is that of real KITTI records (gyro 2e-3 to 6e-3 rad/sqrt(s) per axis while moving, over the 106 real drives);
+    on such records the smoother beats the filter, which beats the OXTS solution, on relative translation, and
+    matches the OXTS attitude (its own 100 Hz INS) on relative rotation. No start-up transient: the first
+    scans are registered as well as the rest."""
+    from adi_prep.navigation.noise import sampling_residuals
+
+    m = simulate_motion(layout, 600, 1, MotionConfig(imu_grade="tactical"))
+    t0 = int(m.times_100hz_ns[0])
+    t_ox = (m.times_100hz_ns[m.scan_oxts_index] - t0) * 1e-9
+    res = sampling_residuals(t_ox, m.oxts_scan)
+    moving = res.speed > 1.0
+    gyro_rms = np.sqrt(np.mean(res.gyro[moving] ** 2 / res.tau[moving, None], axis=0))
+    assert np.all((gyro_rms > 1e-3) & (gyro_rms < 1e-2)), gyro_rms
+    t_scans = (m.scan_times_ns - t0) * 1e-9
+    run = run_filter(t_ox, m.oxts_scan, NavConfig())
+    assert run.layout.n == 21
+    smo = poses_from_run(run, t_scans, "smoother")
+    fil = poses_from_run(run, t_scans, "filter")
+    oxts = estimate_scan_poses(t_ox, m.oxts_scan, t_scans, "oxts", scan_records=m.oxts_scan)
+    errs = {k: relative_pose_errors(p.T_world_imu, m.T_world_imu_scan, 1) for k, p in
+            (("oxts", oxts), ("filter", fil), ("smoother", smo))}
+    rms = {k: (float(np.sqrt(np.mean(t**2))), float(np.sqrt(np.mean(r**2)))) for k, (t, r) in errs.items()}
+    assert rms["smoother"][0] < rms["filter"][0] < rms["oxts"][0], rms
+    assert rms["smoother"][1] <= 1.1 * rms["oxts"][1], rms
+    te, re = errs["smoother"]
+    assert te[:9].mean() <= 1.5 * np.median(te[9:]), (te[:9], np.median(te[9:]))
+    assert re[:9].mean() <= 1.5 * np.median(re[9:]), (re[:9], np.median(re[9:]))

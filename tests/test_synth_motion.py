@@ -251,10 +251,16 @@ def test_velocity_and_body_rate_match_finite_differences(layout):
     w_fd = np.stack([W[:, 2, 1], W[:, 0, 2], W[:, 1, 0]], -1)
     np.testing.assert_allclose(ev["w_b"], w_fd, atol=1e-6)
     assert np.all(np.abs(ev["speed"] - 10.0) <= 2.0 + 1e-9)
-    # the epoch-averaged gyro truth is the body rate at the epoch's midpoint plus the Earth rate seen in the body
+    # the epoch-averaged gyro truth is the body rate averaged over the epoch (Simpson's rule on 11 points: the
+    # 3-15 Hz vibration is not linear over 10 ms) plus the Earth rate seen in the body
     ns = res.times_100hz_ns[100:2000]
-    t_mid = (0.5 * (ns[1:] + ns[:-1]) - res.config.start_time_ns) * 1e-9
-    w_mid = traj.evaluate(t_mid)["w_b"]
+    ta = (ns[:-1] - res.config.start_time_ns) * 1e-9
+    tb = (ns[1:] - res.config.start_time_ns) * 1e-9
+    frac = np.linspace(0.0, 1.0, 11)
+    simpson = np.array([1, 4, 2, 4, 2, 4, 2, 4, 2, 4, 1]) / 30.0
+    tt = ta[:, None] + frac[None, :] * (tb - ta)[:, None]
+    w_all = traj.evaluate(tt.reshape(-1))["w_b"].reshape(len(ta), 11, 3)
+    w_mid = np.einsum("j,kjd->kd", simpson, w_all)
     L = np.radians(res.true_lla_100hz[101:2000, 0])
     w_ie_enu = WIE * np.stack([np.zeros_like(L), np.cos(L), np.sin(L)], -1)
     C_enu_body = np.einsum("ij,kjl,lm->kim", np.array([[0, 1, 0], [1, 0, 0], [0, 0, -1]]),
@@ -488,7 +494,8 @@ def test_speed_profile_limits(layout):
 
 
 def test_body_rolls_in_curves_and_pitches_under_acceleration(layout):
-    sus = Suspension(roll_deg=0.0, pitch_deg=0.0, heave_m=0.0, roll_per_lat_accel_deg=0.5, pitch_per_accel_deg=0.2)
+    sus = Suspension(roll_deg=0.0, pitch_deg=0.0, heave_m=0.0, roll_per_lat_accel_deg=0.5, pitch_per_accel_deg=0.2,
+                     vibration_deg=(0.0, 0.0, 0.0), vibration_heave_m=0.0)
     res = simulate_motion(layout, 900, seed=9, config=MotionConfig(suspension=sus))
     t = (res.times_100hz_ns - res.config.start_time_ns) * 1e-9
     s, v, a = res.trajectory.station(t)

@@ -40,11 +40,8 @@ class NavConfig:
     accel_noise_psd: float = 3.85e-6  # m^2/s^3
     accel_bias_psd: float = 1e-8  # m^2/s^5
     gyro_bias_psd: float = 1e-12  # rad^2/s^3
-    # point-sampling error of 10 Hz records (navigation.noise, ML fit to the real drives) times sampling_scale:
-    # the fitted variance is the mean of a heavy-tailed residual (median / mean 0.1-0.4); 0.3 x the fit puts
-    # the fleet's median NIS at 1, and the gate handles the tail
+    # point-sampling error of 10 Hz records (navigation.noise: the ML fit to the real drives, used as fitted)
     sampling: SamplingNoise = field(default_factory=SamplingNoise)
-    sampling_scale: float = 0.3
     # the INS starts from the first record's attitude: its error is the OXTS's (as att_sigma_rad)
     init_att_sigma_rad: tuple[float, float, float] = (math.radians(0.03), math.radians(0.03), math.radians(0.1))
     init_vel_sigma: float = 0.05
@@ -79,7 +76,7 @@ class NavConfig:
     # covariance matching of the white OXTS position / attitude noise per drive (10 Hz input; ins_gnss.run_filter)
     adaptive_noise: bool = True
     adaptive_passes: int = 2
-    adaptive_max_scale: float = 10.0  # largest factor (the floor is 0.01); 10: heading white up to 0.03 deg
+    adaptive_max_scale: float = 30.0  # largest factor (the floor is 0.01)
     adaptive_window_s: float = 30.0
     good_navstat: tuple[int, ...] = (4,)
     imu_average: str = "auto"

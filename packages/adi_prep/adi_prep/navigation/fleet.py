@@ -118,14 +118,22 @@ def write_fleet_report(out: Path, rows: list[DriveRow], title: str) -> dict:
     ok = [r for r in rows if not r.error]
     fig, ax = plt.subplots(3, 1, figsize=(12, 8), sharex=True)
     x = np.arange(len(ok))
-    ax[0].semilogy(x, [r.mean_nis_per_dim for r in ok], "o", ms=3)
+    jump = np.array([r.oxts_unexplained_m > 0.5 for r in ok])
+
+    def dots(a, values, log: bool) -> None:
+        v = np.array(values)
+        plot = a.semilogy if log else a.plot
+        plot(x[~jump], v[~jump], "o", ms=3, color="tab:blue", label="OXTS agrees with its velocity (0.5 m / 1 s)")
+        plot(x[jump], v[jump], "s", ms=4, color="tab:red", label="OXTS jumps or glides")
+
+    dots(ax[0], [r.mean_nis_per_dim for r in ok], True)
     ax[0].axhspan(0.3, 3.0, color="g", alpha=0.1, label="[0.3, 3]")
     ax[0].set_ylabel("mean NIS / dim")
-    ax[0].legend(loc="upper right")
-    ax[1].plot(x, [r.max_att_departure_deg for r in ok], "o", ms=3)
+    ax[0].legend(loc="upper right", fontsize=8)
+    dots(ax[1], [r.max_att_departure_deg for r in ok], False)
     ax[1].axhline(0.5, color="r", lw=0.8)
     ax[1].set_ylabel("max attitude\ndeparture (deg)")
-    ax[2].semilogy(x, [r.max_horizontal_over_accuracy for r in ok], "o", ms=3)
+    dots(ax[2], [r.max_horizontal_over_accuracy for r in ok], True)
     ax[2].axhline(3.0, color="r", lw=0.8)
     ax[2].set_ylabel("max horizontal\ndeparture / pos_accuracy")
     ax[2].set_xlabel("drive (sorted by name)")

@@ -32,13 +32,9 @@ import numpy as np
 class SamplingNoise:
     """Per-step variance coefficients of point-sampled IMU records (module docstring), body axes FRD."""
 
-    # heading (z): the ML fit puts all of it in the floor (1.82e-6, speed 0) because the OXTS heading jitters at
-    # standstill on some drives (drive-specific: 4e-9 to 2e-6 rad^2 per record, taken by the adaptive R); the
-    # model keeps a third of that floor and carries the moving drives' level by speed (3e-8 v^2: 1.5e-6 at
-    # 7 m/s); docs/navigation_noise.md has the trade-off against the attitude departure from OXTS
-    gyro_floor_psd: tuple[float, float, float] = (1.13e-8, 1.12e-8, 6.0e-7)  # rad^2/s
+    gyro_floor_psd: tuple[float, float, float] = (1.13e-8, 1.12e-8, 1.82e-6)  # rad^2/s
     gyro_change_gain: tuple[float, float, float] = (0.468, 0.416, 0.539)  # dimensionless
-    gyro_speed_psd: tuple[float, float, float] = (2.25e-8, 3.0e-8, 3.0e-8)  # rad^2/s per (m/s)^2
+    gyro_speed_psd: tuple[float, float, float] = (2.25e-8, 3.0e-8, 0.0)  # rad^2/s per (m/s)^2
     accel_floor_psd: tuple[float, float, float] = (6.41e-6, 2.79e-6, 2.51e-6)  # m^2/s^3
     accel_change_gain: tuple[float, float, float] = (0.427, 0.0851, 0.307)
     accel_speed_psd: tuple[float, float, float] = (1.17e-5, 2.57e-5, 6.1e-5)  # m^2/s^3 per (m/s)^2

@@ -33,10 +33,11 @@ def attitude_gyro_residual(t: np.ndarray, C_b_n: np.ndarray, w_b: np.ndarray) ->
 
 
 def unexplained_motion(residual: np.ndarray, t: np.ndarray, window_s: float) -> np.ndarray:
-    """(N,) largest |sum of residuals| over the windows of at most window_s ending at each record.
+    """(N,) largest |sum of residuals| over the windows [t_j, t_k] of at most window_s ending at each record k.
 
-    residual (N, 3) per record (0 for the first), t (N,) s: how far the OXTS moved unlike its own rate sensor
-    over any stretch up to window_s (a slow glide of the solution shows here, not in one record).
+    residual (N, 3) per record, the increment from the previous record (0 for the first), t (N,) s: how far the
+    OXTS moved unlike its own rate sensor over any stretch up to window_s (a slow glide of the solution shows
+    here, not in one record). A window from record j to k sums the increments j+1 .. k.
     """
     c = np.concatenate([np.zeros((1, 3)), np.cumsum(residual, axis=0)])
     t = np.asarray(t, dtype=float)
@@ -45,6 +46,6 @@ def unexplained_motion(residual: np.ndarray, t: np.ndarray, window_s: float) -> 
     for lag in range(int(np.max(np.arange(len(t)) - start, initial=0)) + 1):
         j = np.arange(len(t)) - lag
         ok = j >= start
-        d = np.linalg.norm(c[np.arange(len(t)) + 1] - c[np.maximum(j, 0)], axis=-1)
+        d = np.linalg.norm(c[np.arange(len(t)) + 1] - c[np.maximum(j, 0) + 1], axis=-1)
         out = np.where(ok, np.maximum(out, d), out)
     return out

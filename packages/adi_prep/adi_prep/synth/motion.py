@@ -124,6 +124,14 @@ class Suspension:
     freq_range_hz: tuple[float, float] = (0.7, 2.0)
     n_components: int = 3
     v_ref: float = 10.0  # amplitudes are scaled by v / v_ref
+    # body vibration (wheels, road texture) above the 5 Hz Nyquist rate of the 10 Hz synced records: sinusoids in
+    # roll, pitch, yaw (deg, each component) about the IMU and in heave (m), scaled by v / v_ref like the
+    # suspension. Sized so that the synced records' sampling residual while moving
+    # (navigation.noise.sampling_residuals) is the real KITTI records' (docs/navigation_noise.md)
+    vibration_deg: tuple[float, float, float] = (0.012, 0.015, 0.006)
+    vibration_heave_m: float = 3e-5
+    vibration_freq_range_hz: tuple[float, float] = (3.0, 15.0)
+    vibration_components: int = 4
 
 
 @dataclass(frozen=True)
@@ -279,6 +287,9 @@ class VehicleTrajectory:
     susp_freq: np.ndarray  # (3, n) Hz
     susp_phase: np.ndarray  # (3, n) rad
     susp_v_ref: float
+    vib_amp: np.ndarray = field(default_factory=lambda: np.zeros((4, 0)))  # (4, m) roll, pitch, yaw (rad), heave (m)
+    vib_freq: np.ndarray = field(default_factory=lambda: np.zeros((4, 0)))  # (4, m) Hz
+    vib_phase: np.ndarray = field(default_factory=lambda: np.zeros((4, 0)))  # (4, m) rad
     roll_gain: float = 0.0  # rad per m/s^2 of lateral acceleration
     camber: float = 0.0  # cross slope: the road at offset d lies camber |d| below the centreline
     pitch_gain: float = 0.0  # rad per m/s^2 of longitudinal acceleration
@@ -294,6 +305,18 @@ class VehicleTrajectory:
         arg = w * t[None, None, :] + self.susp_phase[:, :, None]
         base = np.sum(self.susp_amp[:, :, None] * np.sin(arg), axis=1)
         dbase = np.sum(self.susp_amp[:, :, None] * w * np.cos(arg), axis=1)
+        g, dg = v / self.susp_v_ref, a / self.susp_v_ref
+        return g * base, dg * base + g * dbase
+
+    def _vibration(self, t: np.ndarray, v: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(4, K) roll, pitch, yaw, heave vibration and their time derivatives, scaled by v / v_ref."""
+        if self.vib_amp.shape[1] == 0:
+            z = np.zeros((4, t.shape[0]))
+            return z, z
+        w = 2.0 * np.pi * self.vib_freq[:, :, None]
+        arg = w * t[None, None, :] + self.vib_phase[:, :, None]
+        base = np.sum(self.vib_amp[:, :, None] * np.sin(arg), axis=1)
+        dbase = np.sum(self.vib_amp[:, :, None] * w * np.cos(arg), axis=1)
         g, dg = v / self.susp_v_ref, a / self.susp_v_ref
         return g * base, dg * base + g * dbase
 
@@ -325,26 +348,37 @@ class VehicleTrajectory:
         dsus, dsus_dt = self._suspension(t, sd, sdd)
         # on a cambered lane the body sits on the cross slope: right lane (d < 0) -> left side up (roll > 0)
         roll_c = -np.sign(self.lane_offset) * np.arctan(self.camber)
-        roll = roll_c + self.roll_gain * a_lat + dsus[0]
-        pitch = pitch_r - self.pitch_gain * sdd + dsus[1]
-        heave = dsus[2]
-        roll_d = self.roll_gain * a_lat_d + dsus_dt[0]
-        pitch_d = pitch_r_s * sd - self.pitch_gain * sddd + dsus_dt[1]
-        yaw_d = yaw_s * sd
-        R = rot_z(yaw) @ rot_y(pitch) @ rot_x(roll)
-        # body rates of R = Rz(yaw) Ry(pitch) Rx(roll) from the Euler rates (ZYX kinematics)
-        sr, cr, sp, cp = np.sin(roll), np.cos(roll), np.sin(pitch), np.cos(pitch)
-        w_b = np.stack([roll_d - yaw_d * sp, pitch_d * cr + yaw_d * cp * sr, -pitch_d * sr + yaw_d * cp * cr], -1)
+        vib, vib_dt = self._vibration(t, sd, sdd)
+        # suspension attitude (rotates the IMU about the road contact: the lever), then the vibration about the IMU
+        roll_s = roll_c + self.roll_gain * a_lat + dsus[0]
+        pitch_s = pitch_r - self.pitch_gain * sdd + dsus[1]
+        heave = dsus[2] + vib[3]
+        roll_sd = self.roll_gain * a_lat_d + dsus_dt[0]
+        pitch_sd = pitch_r_s * sd - self.pitch_gain * sddd + dsus_dt[1]
+        yaw_sd = yaw_s * sd
+        R_s = rot_z(yaw) @ rot_y(pitch_s) @ rot_x(roll_s)
+        w_s = _zyx_body_rates(roll_s, pitch_s, roll_sd, pitch_sd, yaw_sd)
+        roll, pitch, yaw_b = roll_s + vib[0], pitch_s + vib[1], yaw + vib[2]
+        R = rot_z(yaw_b) @ rot_y(pitch) @ rot_x(roll)
+        w_b = _zyx_body_rates(roll, pitch, roll_sd + vib_dt[0], pitch_sd + vib_dt[1], yaw_sd + vib_dt[2])
         up = self.imu_height + heave
-        lever = np.stack([np.zeros_like(up), np.zeros_like(up), up], -1)  # body frame
+        lever = np.stack([np.zeros_like(up), np.zeros_like(up), up], -1)  # suspension body frame
         left = np.stack([-np.sin(yaw), np.cos(yaw), np.zeros_like(yaw)], -1)
         dleft = np.stack([-np.cos(yaw), -np.sin(yaw), np.zeros_like(yaw)], -1)
-        p = self.centreline(s) + self.lane_offset * left + np.einsum("kij,kj->ki", R, lever)
+        p = self.centreline(s) + self.lane_offset * left + np.einsum("kij,kj->ki", R_s, lever)
         p[:, 2] -= self.camber * abs(self.lane_offset)
-        dlever = np.cross(w_b, lever)
-        dlever[:, 2] += dsus_dt[2]
-        v = c1 * sd[:, None] + self.lane_offset * yaw_d[:, None] * dleft + np.einsum("kij,kj->ki", R, dlever)
-        return {"p": p, "v": v, "R": R, "w_b": w_b, "roll": roll, "pitch": pitch, "yaw": yaw, "s": s, "speed": sd}
+        dlever = np.cross(w_s, lever)
+        dlever[:, 2] += dsus_dt[2] + vib_dt[3]
+        v = c1 * sd[:, None] + self.lane_offset * yaw_sd[:, None] * dleft + np.einsum("kij,kj->ki", R_s, dlever)
+        return {"p": p, "v": v, "R": R, "w_b": w_b, "roll": roll, "pitch": pitch, "yaw": yaw_b, "s": s,
+                "speed": sd}
+
+
+def _zyx_body_rates(roll: np.ndarray, pitch: np.ndarray, roll_d: np.ndarray, pitch_d: np.ndarray,
+                    yaw_d: np.ndarray) -> np.ndarray:
+    """Body rates (K, 3) of R = Rz(yaw) Ry(pitch) Rx(roll) from the Euler rates (ZYX kinematics)."""
+    sr, cr, sp, cp = np.sin(roll), np.cos(roll), np.sin(pitch), np.cos(pitch)
+    return np.stack([roll_d - yaw_d * sp, pitch_d * cr + yaw_d * cp * sr, -pitch_d * sr + yaw_d * cp * cr], -1)
 
 
 def make_trajectory(layout: RoadLayout, config: MotionConfig, duration_s: float,
@@ -359,10 +393,16 @@ def make_trajectory(layout: RoadLayout, config: MotionConfig, duration_s: float,
     amp = amp * rng.uniform(0.5, 1.0, size=(3, n))
     freq = rng.uniform(*sus.freq_range_hz, size=(3, n))
     phase = rng.uniform(0.0, 2.0 * np.pi, size=(3, n))
+    # vibration, drawn after the suspension (a seed keeps the suspension it had before vibration existed)
+    nv = max(int(sus.vibration_components), 0)
+    vr, vp, vy = (np.radians(x) for x in sus.vibration_deg)
+    v_amp = np.array([[vr] * nv, [vp] * nv, [vy] * nv, [sus.vibration_heave_m] * nv]) * rng.uniform(0.5, 1.0, (4, nv))
+    v_freq = rng.uniform(*sus.vibration_freq_range_hz, size=(4, nv))
+    v_phase = rng.uniform(0.0, 2.0 * np.pi, size=(4, nv))
     on = 1.0 if sus.enabled else 0.0
     d = -0.5 * layout.config.lane_width if config.lane_offset is None else float(config.lane_offset)
     return VehicleTrajectory(spline, config.s_start, float(layout.s[-1]), ramps, d, config.imu_height,
-                             amp * on, freq, phase, sus.v_ref,
+                             amp * on, freq, phase, sus.v_ref, v_amp * on, v_freq, v_phase,
                              roll_gain=on * np.radians(sus.roll_per_lat_accel_deg),
                              pitch_gain=on * np.radians(sus.pitch_per_accel_deg), camber=config.camber)
 
