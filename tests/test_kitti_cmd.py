@@ -31,6 +31,10 @@ def test_kitti_writes_a_cache_and_reports(drive, tmp_path):
     with h5py.File(out, "r") as f:
         assert f["adi"].shape == (3, 188, 621, 3) and f.attrs["complete"]
         assert '"adi_window_h": 11' in f.attrs["params"]
+        assert '"scan_time_source": "velodyne"' in f.attrs["params"]
+        from adi_prep.readers.timestamps import read_timestamps
+
+        assert np.array_equal(f["timestamps_ns"][()], read_timestamps(drive / "velodyne_points" / "timestamps.txt"))
     res = run("kitti", "--drive", drive, "--out", out, "--pose-source", "groundtruth", "--window", "11x5")
     assert res.exit_code == 0 and "nothing to do" in res.output
     res = run("kitti", "--drive", drive, "--out", out, "--pose-source", "groundtruth")
@@ -165,3 +169,73 @@ def test_kitti_interrupted_keeps_the_partial_cache_and_resumes(drive, tmp_path, 
     res = run("kitti", "--drive", drive, "--out", out, "--pose-source", "groundtruth")
     assert res.exit_code == 0 and "2 frames written this run, 1 resumed" in res.output
     assert out.exists() and not (tmp_path / "i.h5.partial").exists()
+
+
+# ---- scan times: missing, repeated, swapped or garbled velodyne stamps ------------------------------------------
+
+
+def _copy_drive(src: Path, dst_root: Path) -> Path:
+    """A copy of a drive folder (with its date folder's calibration) that a test may damage; its OXTS stamps
+    are moved 3 ms later than the scans', so that a fallback to them shows in the cache."""
+    import shutil
+
+    from adi_prep.readers.timestamps import read_timestamps, write_timestamps
+
+    date = dst_root / src.parent.name
+    date.mkdir(parents=True)
+    for f in src.parent.glob("calib_*.txt"):
+        shutil.copy(f, date / f.name)
+    d = Path(shutil.copytree(src, date / src.name))
+    ox = d / "oxts" / "timestamps.txt"
+    write_timestamps(ox, read_timestamps(ox) + 3_000_000)
+    return d
+
+
+def _oxts_stamps(drive: Path) -> np.ndarray:
+    from adi_prep.readers.timestamps import read_timestamps
+
+    return read_timestamps(drive / "oxts" / "timestamps.txt")
+
+
+def test_drive_without_velodyne_stamps_gets_the_oxts_stamps_recorded(drive, tmp_path):
+    d = _copy_drive(drive, tmp_path / "raw")
+    (d / "velodyne_points" / "timestamps.txt").unlink()
+    out = tmp_path / "c.h5"
+    res = run("kitti", "--drive", d, "--out", out, "--pose-source", "oxts")
+    assert res.exit_code == 0, res.output
+    with h5py.File(out, "r") as f:
+        ts = f["timestamps_ns"][()]
+        assert np.array_equal(ts, _oxts_stamps(d)) and np.all(ts > 0)
+        assert not np.array_equal(ts, _oxts_stamps(drive))  # not the scans' own stamps
+        assert '"scan_time_source": "oxts"' in f.attrs["params"]
+        assert "synced OXTS stamps" in f.attrs["problems"] and "timestamps.txt does not exist" in f.attrs["problems"]
+
+
+@pytest.mark.parametrize("damage", ["repeat", "swap", "garble", "missing_line"])
+def test_bad_velodyne_stamps_stop_with_file_and_line_unless_oxts_fallback(drive, tmp_path, damage):
+    d = _copy_drive(drive, tmp_path / "raw")
+    path = d / "velodyne_points" / "timestamps.txt"
+    lines = path.read_text().splitlines()
+    if damage == "repeat":
+        lines[2] = lines[1]
+    elif damage == "swap":
+        lines[1], lines[2] = lines[2], lines[1]
+    elif damage == "garble":
+        lines[1] = "2011-09-26 13:02:25.96X"
+    else:
+        del lines[1]
+    path.write_text("\n".join(lines) + "\n")
+    res = run("kitti", "--drive", d, "--out", tmp_path / "x.h5", "--pose-source", "oxts")
+    assert res.exit_code == 1 and "Traceback" not in res.output
+    assert str(path) in res.output
+    if damage != "missing_line":
+        assert "line 2" in res.output or "line 3" in res.output, res.output
+    out = tmp_path / "fb.h5"
+    res = run("kitti", "--drive", d, "--out", out, "--pose-source", "oxts", "--timestamp-fallback", "oxts")
+    assert res.exit_code == 0, res.output
+    with h5py.File(out, "r") as f:
+        assert np.array_equal(f["timestamps_ns"][()], _oxts_stamps(d))
+        assert not np.array_equal(f["timestamps_ns"][()], _oxts_stamps(drive))
+        assert '"scan_time_source": "oxts"' in f.attrs["params"]
+        assert '"timestamp_fallback": "oxts"' in f.attrs["params"]
+        assert "synced OXTS stamps" in f.attrs["problems"]

@@ -30,6 +30,10 @@ def adi_options(f: Callable) -> Callable:
                      help="3-D closeness threshold, part proportional to the range."),
         click.option("--adi-scale", type=float, default=d.scale_m_per_px, show_default=True,
                      help="V (m/px) that maps to 1 (values above saturate)."),
+        click.option("--timestamp-fallback", type=click.Choice(["none", "oxts"]), default="none", show_default=True,
+                     help="A bad velodyne_points/timestamps.txt (garbled, repeated, backwards, wrong count) stops the "
+                          "run; 'oxts' takes the synced OXTS stamps as scan times instead (recorded in the cache's "
+                          "params and problems). A missing file always falls back to them, reported."),
         click.option("--workers", type=click.IntRange(1), default=1, show_default=True,
                      help="Worker processes computing frames (the parent writes)."),
         click.option("--shard", default=None, metavar="I/N",
@@ -49,7 +53,7 @@ def adi_options(f: Callable) -> Callable:
 
 
 def make_config(adi_mode: str, pose_source: str, window: str, max_3d_dist: float, max_3d_dist_rel: float,
-                adi_scale: float) -> PrepConfig:
+                adi_scale: float, timestamp_fallback: str = "none") -> PrepConfig:
     """PrepConfig from the command-line options (bad values -> click.BadParameter)."""
     try:
         h, w = (int(x) for x in window.lower().split("x"))
@@ -58,7 +62,7 @@ def make_config(adi_mode: str, pose_source: str, window: str, max_3d_dist: float
     except ValueError as exc:
         raise click.BadParameter(f"{window!r}: {exc}" if "window" in str(exc) or "x" in window else str(exc),
                                  param_hint="--window/--max-3d-dist/--adi-scale") from None
-    return PrepConfig(adi_mode=adi_mode, pose_source=pose_source, adi=adi)
+    return PrepConfig(adi_mode=adi_mode, pose_source=pose_source, adi=adi, timestamp_fallback=timestamp_fallback)
 
 
 def progress_factory(label: str) -> Callable[[int], object]:
@@ -94,8 +98,8 @@ def run_and_report(fn: Callable, out: Path, **kwargs) -> None:
 @click.option("--frames", default=None, metavar="A:B", help="Frame positions A..B-1 (Python slice; default all).")
 @adi_options
 def kitti(drive: Path, out: Path, frames: str | None, adi_mode: str, pose_source: str, window: str,
-          max_3d_dist: float, max_3d_dist_rel: float, adi_scale: float, workers: int, shard: str | None,
-          skip_bad: bool, compression: str, overwrite: bool) -> None:
+          max_3d_dist: float, max_3d_dist_rel: float, adi_scale: float, timestamp_fallback: str, workers: int,
+          shard: str | None, skip_bad: bool, compression: str, overwrite: bool) -> None:
     """Preprocess a raw KITTI drive into an HDF5 cache: RGB, 3-channel ADI, depth, normals, labels, poses.
 
     The cache is written to OUT.partial and renamed to OUT when complete; an interrupted run is resumed by
@@ -104,7 +108,7 @@ def kitti(drive: Path, out: Path, frames: str | None, adi_mode: str, pose_source
     """
     from adi_prep.cache.pipeline import run_kitti
 
-    config = make_config(adi_mode, pose_source, window, max_3d_dist, max_3d_dist_rel, adi_scale)
+    config = make_config(adi_mode, pose_source, window, max_3d_dist, max_3d_dist_rel, adi_scale, timestamp_fallback)
     run_and_report(run_kitti, out, drive_path=drive, config=config, frames=frames, shard=shard, workers=workers,
                    skip_bad=skip_bad, overwrite=overwrite, progress=progress_factory("frames"),
                    compression="" if compression == "none" else compression)

@@ -34,13 +34,17 @@ def _write_atomic(path: Path, write) -> None:
 @click.option("--filter-states", type=click.Choice(["auto", "15"]), default="auto", show_default=True,
               help="auto: OXTS errors as Gauss-Markov states (18 at 100 Hz, 21 at 10 Hz); 15: the paper's plain "
                    "filter (OXTS errors white, in R).")
+@click.option("--timestamp-fallback", type=click.Choice(["none", "oxts"]), default="none", show_default=True,
+              help="A bad velodyne_points/timestamps.txt (garbled, repeated, backwards, wrong count) stops the run; "
+                   "'oxts' takes the synced OXTS stamps instead (reported). A missing file always falls back.")
 @click.option("--velocity/--no-velocity", default=False, show_default=True,
               help="Also use the OXTS velocity as a measurement.")
 @click.option("--cov", "cov_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the 6x6 pose covariances (36 numbers a line: E, N, U m then rotation rad).")
 @click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Write report.md/.json and PNG plots comparing all three sources (vs ground truth if present).")
-def poses(drive_dir: Path, out: Path, source: str, loop: str, rate: str, filter_states: str, velocity: bool,
+def poses(drive_dir: Path, out: Path, source: str, loop: str, rate: str, filter_states: str,
+          timestamp_fallback: str, velocity: bool,
           cov_path: Path | None, report_dir: Path | None) -> None:
     """Estimate the IMU pose of every scan of a KITTI (or synthetic KITTI) raw drive and write it as text."""
     import numpy as np
@@ -59,22 +63,22 @@ def poses(drive_dir: Path, out: Path, source: str, loop: str, rate: str, filter_
     cfg = NavConfig(loop=loop, use_velocity=velocity, filter_states=filter_states)
     try:
         drive = RawDrive(drive_dir)
-        inp = drive_inputs(drive, prefer_extract=rate != "10")
-        if rate == "100" and inp["rate"] != "100 Hz extract":
+        inp = drive_inputs(drive, prefer_extract=rate != "10", timestamp_fallback=timestamp_fallback)
+        if rate == "100" and inp.rate != "100 Hz extract":
             raise click.ClickException(f"{drive_dir}: --rate 100 asked but the drive has no _extract OXTS")
         wanted = ["oxts", "filter", "smoother"] if report_dir is not None else [source]
         results = {}
         run = None
-        with click.progressbar(wanted, label=f"poses from {inp['rate']} OXTS ({len(inp['t_oxts'])} records)",
+        with click.progressbar(wanted, label=f"poses from {inp.rate} OXTS ({len(inp.t_oxts)} records)",
                                file=sys.stderr) as bar:
             for name in bar:
                 if name == "oxts":
-                    results[name] = estimate_scan_poses(inp["t_oxts"], inp["records"], inp["t_scans"], name, cfg,
-                                                        scan_records=inp["scan_records"], t0_ns=inp["t0_ns"])
+                    results[name] = estimate_scan_poses(inp.t_oxts, inp.records, inp.t_scans, name, cfg,
+                                                        scan_records=inp.scan_records, t0_ns=inp.t0_ns)
                     continue
                 if run is None:  # filter and smoother share one forward run
-                    run = run_filter(inp["t_oxts"], inp["records"], cfg, inp["source_name"])
-                results[name] = poses_from_run(run, inp["t_scans"], name, t0_ns=inp["t0_ns"])
+                    run = run_filter(inp.t_oxts, inp.records, cfg, inp.source_name)
+                results[name] = poses_from_run(run, inp.t_scans, name, t0_ns=inp.t0_ns)
         res = results[source]
         if not np.all(np.isfinite(res.T_world_imu)):
             raise click.ClickException(f"{drive_dir}: the {source} produced non-finite poses")
@@ -92,11 +96,11 @@ def poses(drive_dir: Path, out: Path, source: str, loop: str, rate: str, filter_
                 gt_poses = None
             biases = (gt.accel_bias, gt.gyro_bias) if gt is not None and gt.accel_bias is not None else None
             write_pose_report(report_dir, results, gt_poses, biases, title=drive_dir.name,
-                              inputs=f"{inp['rate']} OXTS from {inp['source_name']}, {len(inp['t_scans'])} scans, "
+                              inputs=f"{inp.rate} OXTS from {inp.source_name}, {len(inp.t_scans)} scans, "
                                      f"loop {loop}, velocity aiding {'on' if velocity else 'off'}")
     except (KittiFormatError, NavigationError, FileNotFoundError) as exc:
         raise click.ClickException(str(exc)) from None
-    for p in inp["problems"] + res.problems:
+    for p in inp.problems + res.problems:
         click.echo(f"warning: {p}", err=True)
     click.echo(f"{len(res.T_world_imu)} poses ({source}) written to {out}")
     if report_dir is not None:

@@ -28,8 +28,8 @@ from roadseg_cli.adi_prep_cmds.kitti_cmd import adi_options, make_config, progre
 @adi_options
 def road(road_root: Path, out: Path, split: str, raw_root: Path | None, mapping: Path | None,
          allow_missing_scans: bool, adi_mode: str, pose_source: str, window: str, max_3d_dist: float,
-         max_3d_dist_rel: float, adi_scale: float, workers: int, shard: str | None, skip_bad: bool,
-         compression: str, overwrite: bool) -> None:
+         max_3d_dist_rel: float, adi_scale: float, timestamp_fallback: str, workers: int, shard: str | None,
+         skip_bad: bool, compression: str, overwrite: bool) -> None:
     """Preprocess a road-benchmark split: RGB, ADI, depth, normals, devkit labels (1 road, 0 not, 255 ignored).
 
     Frames the mapping ties to a raw drive get 3-channel temporal ADIs (scans t-1, t-2 of that drive); the
@@ -41,7 +41,7 @@ def road(road_root: Path, out: Path, split: str, raw_root: Path | None, mapping:
 
     if (raw_root is None) != (mapping is None):
         raise click.UsageError("--raw-root and --mapping go together")
-    config = make_config(adi_mode, pose_source, window, max_3d_dist, max_3d_dist_rel, adi_scale)
+    config = make_config(adi_mode, pose_source, window, max_3d_dist, max_3d_dist_rel, adi_scale, timestamp_fallback)
     run_and_report(run_road, out, road_root=road_root, split=split, config=config, raw_root=raw_root,
                    mapping=mapping, shard=shard, workers=workers, skip_bad=skip_bad, overwrite=overwrite,
                    allow_missing_scans=allow_missing_scans, progress=progress_factory(f"{split} frames"),

@@ -55,6 +55,7 @@ from adi_prep.readers import (
     read_road_mapping,
     read_velodyne_bin,
 )
+from adi_prep.readers.scan_times import TIMESTAMP_FALLBACKS, scan_times
 
 POSE_SOURCES = ("smoother", "filter", "oxts", "groundtruth")
 ROAD_SPLITS = ("train", "val", "test")
@@ -73,6 +74,9 @@ class PrepConfig:
 
     adi_mode: str = "temporal"
     pose_source: str = "smoother"
+    # scan times when velodyne_points/timestamps.txt is bad: 'none' stops, 'oxts' takes the synced OXTS stamps
+    # (readers.scan_times; a missing file always falls back to them, reported)
+    timestamp_fallback: str = "none"
     adi: AdiParams = field(default_factory=AdiParams)
     normals: NormalParams = field(default_factory=NormalParams)
     plard: PlardParams = field(default_factory=PlardParams)
@@ -82,6 +86,9 @@ class PrepConfig:
             raise ValueError(f"adi mode must be one of {ADI_MODES}, got {self.adi_mode!r}")
         if self.pose_source not in POSE_SOURCES:
             raise ValueError(f"pose source must be one of {POSE_SOURCES}, got {self.pose_source!r}")
+        if self.timestamp_fallback not in TIMESTAMP_FALLBACKS:
+            raise ValueError(f"timestamp fallback must be one of {TIMESTAMP_FALLBACKS}, "
+                             f"got {self.timestamp_fallback!r}")
 
     def to_dict(self) -> dict:
         """Flat-ish dict: adi_mode, pose_source, adi_window_h, ... (the ``params`` JSON)."""
@@ -375,7 +382,8 @@ def parse_shard(spec: str | None) -> tuple[int, int]:
     return i, n
 
 
-def drive_poses(drive: RawDrive, source: str) -> tuple[np.ndarray, list[str]]:
+def drive_poses(drive: RawDrive, source: str, timestamp_fallback: str = "none"
+                ) -> tuple[np.ndarray, list[str]]:
     """T_world<-imu (N, 4, 4) of every scan from ``source``, and the problems met on the way."""
     if source == "groundtruth":
         gt = drive.groundtruth
@@ -385,11 +393,11 @@ def drive_poses(drive: RawDrive, source: str) -> tuple[np.ndarray, list[str]]:
         return gt.poses_imu, []
     from adi_prep.navigation.poses import drive_inputs, estimate_scan_poses
 
-    inp = drive_inputs(drive)
-    res = estimate_scan_poses(inp["t_oxts"], inp["records"], inp["t_scans"], source=source,
-                              scan_records=inp["scan_records"] if source == "oxts" else None,
-                              source_name=inp["source_name"], t0_ns=inp["t0_ns"])
-    return res.T_world_imu, list(inp.get("problems", [])) + list(res.problems)
+    inp = drive_inputs(drive, timestamp_fallback=timestamp_fallback)
+    res = estimate_scan_poses(inp.t_oxts, inp.records, inp.t_scans, source=source,
+                              scan_records=inp.scan_records if source == "oxts" else None,
+                              source_name=inp.source_name, t0_ns=inp.t0_ns)
+    return res.T_world_imu, list(inp.problems) + list(res.problems)
 
 
 def _drive_calib(drive: RawDrive) -> dict:
@@ -404,12 +412,9 @@ def drive_frame_jobs(drive: RawDrive, positions: Iterable[int], poses: np.ndarra
     """Jobs of the given frame positions of a raw drive (channels per the start-of-drive rule)."""
     calib = calib or _drive_calib(drive)
     ids = drive.frame_ids
-    try:
-        stamps = drive.timestamps("velodyne")
-        if len(stamps) != len(ids):
-            stamps = None
-    except (KittiFormatError, FileNotFoundError, ValueError):
-        stamps = None
+    stamps = scan_times(drive, config.timestamp_fallback).ns
+    if len(stamps) != len(ids):
+        raise PipelineError(drive.timestamps_path("velodyne"), f"{len(stamps)} scan times for {len(ids)} frames")
     gt = drive.groundtruth if labels else None
     jobs = []
     positions = list(positions)
@@ -432,7 +437,7 @@ def drive_frame_jobs(drive: RawDrive, positions: Iterable[int], poses: np.ndarra
             P2=calib["P2"], R0_rect=calib["R0_rect"], Tr_velo_to_cam=calib["Tr_velo_to_cam"],
             Tr_cam_to_road=calib.get("Tr_cam_to_road"), label_kind=label_kind, label_path=label_path,
             pose=None if poses is None else poses[k],
-            timestamp_ns=int(stamps[k]) if stamps is not None else 0))
+            timestamp_ns=int(stamps[k])))
     return jobs
 
 
@@ -462,13 +467,19 @@ def run_kitti(drive_path: str | Path, out: str | Path, config: PrepConfig, frame
     problems: list[str] = []
     # poses are needed in every ADI mode: the depth/normal targets aggregate t, t-1, t-2 in frame t
     try:
-        poses, problems = drive_poses(drive, config.pose_source)
+        poses, problems = drive_poses(drive, config.pose_source, config.timestamp_fallback)
+        st = scan_times(drive, config.timestamp_fallback)
     except KittiFormatError as exc:
         raise PipelineError(exc.path, exc.problem) from None
+    for p in st.problems:
+        if p not in problems:
+            problems.append(p)
     if len(poses) != n:
         raise PipelineError(drive.path, f"{len(poses)} poses from source {config.pose_source!r} for {n} scans")
     jobs = drive_frame_jobs(drive, positions, poses, config)
-    params = config.to_dict() | {"drive": str(Path(drive_path).resolve()), "frames": frames or ":",
+    params = config.to_dict() | {"scan_time_source": st.source, "timestamp_fallback": config.timestamp_fallback,
+                                 "drive": str(Path(drive_path).resolve()),
+                                 "frames": frames or ":",
                                  "shard": f"{si}/{sn}", "compression": compression or "none"}
     writer = CacheWriter(out, [j.frame_id for j in jobs], [j.source for j in jobs], ["" for _ in jobs], H, W,
                          params, {"drive": str(Path(drive_path).resolve())}, overwrite=overwrite,
@@ -566,8 +577,8 @@ def run_road(road_root: str | Path, out: str | Path, split: str, config: PrepCon
             try:
                 if key not in drives:
                     drive = RawDrive(key)
-                    poses, probs = drive_poses(drive, config.pose_source)
-                    problems += probs
+                    poses, probs = drive_poses(drive, config.pose_source, config.timestamp_fallback)
+                    problems += [p for p in probs if p not in problems]
                     drives[key] = (drive, poses)
                 drive, poses = drives[key]
                 pos = int(np.flatnonzero(drive.frame_ids == index)[0]) if np.any(drive.frame_ids == index) else -1

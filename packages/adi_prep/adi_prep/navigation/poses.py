@@ -246,42 +246,52 @@ def poses_from_run(run: FilterRun, t_scans: np.ndarray, source: str = "smoother"
                       ba, bg, sol, run)
 
 
-def drive_inputs(drive, prefer_extract: bool = True) -> dict:
+@dataclass
+class DriveNavInputs:
+    """A raw drive's navigation inputs: OXTS records and the scan clock, times in s since t0_ns."""
+
+    t_oxts: np.ndarray  # (M,) s
+    records: np.ndarray  # (M,) OXTS records (100 Hz extract or 10 Hz synced)
+    t_scans: np.ndarray  # (N,) s
+    scan_records: np.ndarray  # (N,) the synced records, one per scan
+    t0_ns: int  # the earliest stamp used
+    source_name: str  # the OXTS folder read
+    rate: str  # '100 Hz extract' | '10 Hz synced'
+    scan_time_source: str  # 'velodyne' | 'oxts' (readers.scan_times)
+    problems: list[str] = field(default_factory=list)
+
+
+def drive_inputs(drive, prefer_extract: bool = True, timestamp_fallback: str = "none") -> DriveNavInputs:
     """Pick a RawDrive's OXTS input (100 Hz extract when present, else synced) and the scan clock.
 
-    Returns dict(t_oxts, records, t_scans, scan_records, t0_ns, source_name, rate) with all times in seconds
-    since t0_ns (the earliest stamp used), and the drive-level problems found on the way.
+    Scan times follow readers.scan_times (the Velodyne stamps; the synced OXTS stamps when the file is missing,
+    or when it is bad and timestamp_fallback='oxts'; a bad file otherwise raises KittiFormatError).
     """
+    from adi_prep.readers.scan_times import scan_times
+
     synced = drive.oxts
     ext = drive.extract_oxts() if prefer_extract else None
     series = ext if ext is not None and len(ext) >= 2 else synced
     problems = list(series.problems)
-    try:
-        scan_ns = drive.timestamps("velodyne")
-    except FileNotFoundError:
-        scan_ns = synced.timestamps_ns
-    except ValueError as exc:
-        problems.append(f"{exc}: scan times taken from the synced OXTS stamps")
-        scan_ns = synced.timestamps_ns
+    st = scan_times(drive, timestamp_fallback)
+    problems += st.problems
+    scan_ns = st.ns
     if len(scan_ns) != len(synced):
-        problems.append(f"{drive.path}: {len(scan_ns)} velodyne stamps for {len(synced)} synced OXTS records: "
-                        "scan times taken from the synced OXTS stamps")
-        scan_ns = synced.timestamps_ns
+        problems.append(f"{drive.path}: {len(scan_ns)} scan stamps for {len(synced)} synced OXTS records")
     t0 = int(min(series.timestamps_ns.min(), scan_ns.min()))
-    t_oxts = (series.timestamps_ns - t0).astype(np.float64) / 1e9
-    t_scans = (np.asarray(scan_ns, dtype=np.int64) - t0).astype(np.float64) / 1e9
-    return {"t_oxts": t_oxts, "records": series.records, "t_scans": t_scans, "scan_records": synced.records,
-            "t0_ns": t0, "source_name": str(series.source),
-            "rate": "100 Hz extract" if series is ext else "10 Hz synced", "problems": problems}
+    return DriveNavInputs((series.timestamps_ns - t0).astype(np.float64) / 1e9, series.records,
+                          (np.asarray(scan_ns, dtype=np.int64) - t0).astype(np.float64) / 1e9, synced.records, t0,
+                          str(series.source), "100 Hz extract" if series is ext else "10 Hz synced", st.source,
+                          problems)
 
 
 def estimate_drive_poses(drive, source: str = "smoother", config: NavConfig | None = None,
                          prefer_extract: bool = True) -> PoseResult:
     """Poses of every scan of a readers.RawDrive (100 Hz extract OXTS when present), problems included."""
     inp = drive_inputs(drive, prefer_extract)
-    res = estimate_scan_poses(inp["t_oxts"], inp["records"], inp["t_scans"], source, config,
-                              scan_records=inp["scan_records"], source_name=inp["source_name"], t0_ns=inp["t0_ns"])
-    res.problems = list(inp["problems"]) + res.problems
+    res = estimate_scan_poses(inp.t_oxts, inp.records, inp.t_scans, source, config, scan_records=inp.scan_records,
+                              source_name=inp.source_name, t0_ns=inp.t0_ns)
+    res.problems = list(inp.problems) + res.problems
     return res
 
 

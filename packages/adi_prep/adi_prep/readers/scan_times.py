@@ -1,0 +1,72 @@
+"""Scan times of a raw drive: the Velodyne stamps, or (reported) the synced OXTS stamps in their place.
+
+Policy (README "Data layout"): ``velodyne_points/timestamps.txt`` is read and checked. A missing file is not an
+error: the scans then get the synced OXTS stamps (one per scan, the OXTS sample nearest each scan) and that is
+recorded. A present but bad file (a garbled line, fewer or more lines than scans, a repeated or backwards stamp)
+stops with the file and line, unless ``fallback='oxts'``, which takes the OXTS stamps and records why. Times are
+never left as zeros.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from adi_prep.readers.errors import KittiFormatError, KittiMissingError
+
+TIMESTAMP_FALLBACKS = ("none", "oxts")
+
+
+@dataclass
+class ScanTimes:
+    """(N,) int64 ns per scan, where they came from ('velodyne' or 'oxts'), and what was found on the way."""
+
+    ns: np.ndarray
+    source: str
+    problems: list[str] = field(default_factory=list)
+
+
+def first_non_increasing(ns: np.ndarray) -> int | None:
+    """Index of the first stamp that repeats or goes back (None when strictly increasing)."""
+    bad = np.nonzero(np.diff(np.asarray(ns, dtype=np.int64)) <= 0)[0]
+    return int(bad[0]) + 1 if bad.size else None
+
+
+def _oxts_stamps(drive, n_scans: int, why: str) -> ScanTimes:
+    """The synced OXTS stamps as scan times (they must be one per scan and increasing)."""
+    path = drive.timestamps_path("oxts")
+    try:
+        ox = drive.timestamps("oxts")
+    except (KittiFormatError, KittiMissingError) as exc:
+        raise KittiFormatError(exc.path, f"{exc.problem}; needed as scan times because {why}") from None
+    if ox.size != n_scans:
+        raise KittiFormatError(path, f"{ox.size} OXTS stamps for {n_scans} scans: cannot stand in as scan times "
+                                     f"({why})")
+    bad = first_non_increasing(ox)
+    if bad is not None:
+        raise KittiFormatError(path, f"line {bad + 1}: the stamp repeats or goes back; cannot stand in as scan "
+                                     f"times ({why})")
+    return ScanTimes(ox, "oxts", [f"{drive.path}: scan times are the synced OXTS stamps ({why})"])
+
+
+def scan_times(drive, fallback: str = "none") -> ScanTimes:
+    """Scan times of a readers.RawDrive under the policy of the module docstring."""
+    if fallback not in TIMESTAMP_FALLBACKS:
+        raise ValueError(f"timestamp fallback must be one of {TIMESTAMP_FALLBACKS}, got {fallback!r}")
+    n_scans = len(drive.sensor_frame_ids("velodyne")) if drive.has_data("velodyne") else len(drive)
+    path = drive.timestamps_path("velodyne")
+    if not path.exists():
+        return _oxts_stamps(drive, n_scans, f"{path} does not exist")
+    try:
+        ns = drive.timestamps("velodyne")  # also checks the line count against the scans
+        bad = first_non_increasing(ns)
+        if bad is not None:
+            how = "repeats" if ns[bad] == ns[bad - 1] else "goes back"
+            raise KittiFormatError(path, f"line {bad + 1}: the stamp {how} (line {bad}: a repeated, swapped or "
+                                         "edited line; pass --timestamp-fallback oxts to use the OXTS stamps)")
+    except KittiFormatError as exc:
+        if fallback != "oxts":
+            raise
+        return _oxts_stamps(drive, n_scans, f"{exc.path}: {exc.problem}")
+    return ScanTimes(ns, "velodyne")
