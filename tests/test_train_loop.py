@@ -67,6 +67,8 @@ def test_short_run_lowers_the_loss_and_writes_checkpoints_and_metrics(caches, sh
     assert not list(run.glob("*.tmp"))
     conf = json.loads((run / "config.json").read_text())
     assert conf["model"]["name"] == "paper-rgb-s" and conf["train"]["lr"] == 1e-3
+    # the training caches' preprocessing contract (toy caches: no ADI parameters, LiDAR from ADIs)
+    assert conf["preprocessing"] == {"lidar_modality": "adi"}
     rows = list(csv.DictReader(open(run / "metrics.csv")))
     assert len(rows) == 3 and {"train_total", "train_S", "val_MaxF", "val_AP", "val_FPR", "lr"} <= set(rows[0])
     assert json.loads((run / "metrics.json").read_text())[-1]["epoch"] == 3

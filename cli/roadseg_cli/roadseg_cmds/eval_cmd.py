@@ -35,6 +35,22 @@ def _finite(obj):
     return obj
 
 
+def _warn_preprocessing(loaded, caches) -> None:
+    """Warn (with the differing keys) about caches preprocessed differently from the training caches."""
+    from roadseg_model.data.preprocessing import PreprocessingMismatch, check_cache, describe
+
+    if loaded.preprocessing is None:
+        return
+    for p in caches:
+        try:
+            diff = check_cache(loaded.preprocessing, p, allow_mismatch=True)
+        except PreprocessingMismatch as exc:
+            raise click.ClickException(str(exc)) from None
+        if diff:
+            click.echo(f"warning: {p}: preprocessed differently from the model's training caches: {describe(diff)}",
+                       err=True)
+
+
 @click.command("eval")
 @click.option("--ckpt", required=True, type=click.Path(dir_okay=False), help="Checkpoint (last.pt / best.pt).")
 @click.option("--data", "caches", multiple=True, required=True, type=click.Path(dir_okay=False),
@@ -62,6 +78,7 @@ def eval_(ckpt, caches, bev, json_path, batch_size, device) -> None:
             raise click.ClickException(f"{p}: cache file not found")
     try:
         loaded = load_model(ckpt, device)
+        _warn_preprocessing(loaded, caches)
         ds = dataset_for(loaded, list(caches))
         if not any(ds.has[i]["label"] for i in range(len(ds.paths))):
             raise click.ClickException(f"{', '.join(caches)}: no 'label' dataset: nothing to evaluate against")

@@ -103,11 +103,16 @@ def _check_bev_calib(calib: dict, where: str) -> None:
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Output directory.")
 @click.option("--bev", is_flag=True, help="Also write bird's-eye-view probability PNGs (needs Tr_cam_to_road).")
 @click.option("--batch-size", default=4, show_default=True, type=int, help="Frames per forward pass (--data).")
-@click.option("--pose-source", default="oxts", show_default=True,
-              type=click.Choice(["smoother", "filter", "oxts", "groundtruth"]),
-              help="Poses for the temporal ADI of a raw drive.")
+@click.option("--pose-source", default=None, type=click.Choice(["smoother", "filter", "oxts", "groundtruth"]),
+              help="Poses for the temporal ADI of a raw drive (default: the training caches' pose source).")
+@click.option("--adi", "adi_mode", default=None, type=click.Choice(["temporal", "standard", "plard"]),
+              help="ADI of a raw drive (default: the training caches' ADI mode and parameters).")
+@click.option("--allow-preprocessing-mismatch", is_flag=True,
+              help="Use caches or options preprocessed differently from the model's training caches (the "
+                   "differing parameters are still printed).")
 @click.option("--device", default=None, type=click.Choice(["cpu", "cuda"]), help="Default: CUDA when available.")
-def predict(ckpt, caches, drive, out, bev, batch_size, pose_source, device) -> None:
+def predict(ckpt, caches, drive, out, bev, batch_size, pose_source, adi_mode, allow_preprocessing_mismatch,
+            device) -> None:
     """Write road probability PNGs named as the KITTI benchmark expects, depth PNGs and overlays.
 
     \b
@@ -116,6 +121,8 @@ def predict(ckpt, caches, drive, out, bev, batch_size, pose_source, device) -> N
     OUT/depth/<same name>       uint16 depth x 256, 0 = none (models with task D)
     OUT/overlay/<same name>     road tinted green on the RGB image
     Prints the median time per frame, split into preprocessing (reading / ADI) and model.
+    A raw drive is preprocessed with exactly the parameters of the model's training caches (ADI mode and
+    parameters, pose source); caches or options that differ are refused unless --allow-preprocessing-mismatch.
     """
     import torch
     from roadseg_model.data.cache_dataset import DataError
@@ -132,10 +139,13 @@ def predict(ckpt, caches, drive, out, bev, batch_size, pose_source, device) -> N
     writer = _Writer(Path(out), bev)
     try:
         if caches:
+            for p in caches:
+                _check_contract(loaded, p, allow_preprocessing_mismatch)
             prep_s, model_s = _predict_caches(loaded, list(caches), writer, batch_size, bev)
             extra, what = "", "preprocessing (cache read + resize)"
         else:
-            prep_s, model_s, pose_s = _predict_drive(loaded, Path(drive), writer, pose_source, bev)
+            prep = drive_prep_config(loaded, pose_source, adi_mode, allow_preprocessing_mismatch)
+            prep_s, model_s, pose_s = _predict_drive(loaded, Path(drive), writer, prep, bev)
             extra, what = f"; pose estimation for the drive {pose_s:.2f} s", "preprocessing (read, project, ADI)"
     except DataError as exc:
         raise click.ClickException(str(exc)) from exc
@@ -189,13 +199,58 @@ def _predict_caches(loaded, caches: list[str], writer: _Writer, batch_size: int,
     return prep_s, model_s
 
 
-def _predict_drive(loaded, drive_path: Path, writer: _Writer, pose_source: str, bev: bool):
+def _check_contract(loaded, path: str, allow: bool) -> None:
+    """Refuse (or, when allowed, warn about) a cache preprocessed differently from the training caches."""
+    from roadseg_model.data.preprocessing import PreprocessingMismatch, check_cache, describe
+
+    if loaded.preprocessing is None:
+        click.echo("warning: the checkpoint predates the preprocessing record: caches are not checked", err=True)
+        return
+    if not Path(path).is_file():
+        raise click.ClickException(f"{path}: cache file not found")
+    try:
+        diff = check_cache(loaded.preprocessing, path, allow)
+    except PreprocessingMismatch as exc:
+        raise click.ClickException(str(exc)) from None
+    if diff:
+        click.echo(f"warning: {path}: preprocessed differently from the training caches: {describe(diff)}", err=True)
+
+
+def drive_prep_config(loaded, pose_source: str | None, adi_mode: str | None, allow: bool):
+    """The PrepConfig of the model's training caches (their ADI mode and parameters and pose source).
+
+    A --pose-source or --adi that differs from the training caches' is refused unless allowed. A checkpoint
+    without a preprocessing record falls back to the model's ADI mode, default ADI parameters and OXTS poses.
+    """
+    from adi_prep.cache.pipeline import prep_config_from_params
+
+    contract = loaded.preprocessing
+    if contract is None:
+        click.echo("warning: the checkpoint predates the preprocessing record: default ADI parameters used",
+                   err=True)
+        contract = {"adi_mode": adi_mode or loaded.cfg.adi_mode, "pose_source": pose_source or "oxts"}
+    wanted = dict(contract)
+    for key, opt, value in (("pose_source", "--pose-source", pose_source), ("adi_mode", "--adi", adi_mode)):
+        if value is None or value == contract.get(key):
+            continue
+        msg = f"{opt} {value} differs from the training caches' {key} {contract.get(key)!r}"
+        if not allow:
+            raise click.ClickException(msg + "; pass --allow-preprocessing-mismatch to use it anyway")
+        click.echo(f"warning: {msg}", err=True)
+        wanted[key] = value
+    try:
+        return prep_config_from_params(wanted)
+    except ValueError as exc:
+        raise click.ClickException(f"the checkpoint's preprocessing record cannot be used: {exc}") from None
+
+
+def _predict_drive(loaded, drive_path: Path, writer: _Writer, prep, bev: bool):
     import torch
     from roadseg_model.data.cache_dataset import frame_inputs
     from roadseg_model.inference import to_native
 
     try:
-        from adi_prep.cache.pipeline import PrepConfig, compute_frame, drive_frame_jobs, drive_poses
+        from adi_prep.cache.pipeline import compute_frame, drive_frame_jobs, drive_poses
         from adi_prep.readers import KittiFormatError, RawDrive
     except ImportError as exc:  # pragma: no cover - adi_prep is part of this repository
         raise click.ClickException(f"--drive needs adi_prep's per-frame pipeline ({exc})") from exc
@@ -204,11 +259,11 @@ def _predict_drive(loaded, drive_path: Path, writer: _Writer, pose_source: str, 
     cfg = loaded.cfg
     try:
         drive = RawDrive(drive_path)
-        prep = PrepConfig(adi_mode=cfg.adi_mode, pose_source=pose_source)
         t0 = time.perf_counter()
-        temporal = cfg.uses_lidar and cfg.adi_mode == "temporal"
+        temporal = cfg.uses_lidar and prep.adi_mode == "temporal"
         # standard ADI / RGB-only models need no registration of earlier scans: identity poses, standard jobs
-        poses = drive_poses(drive, pose_source)[0] if temporal else np.tile(np.eye(4), (len(drive), 1, 1))
+        poses = (drive_poses(drive, prep.pose_source, prep.timestamp_fallback)[0] if temporal
+                 else np.tile(np.eye(4), (len(drive), 1, 1)))
         pose_s = time.perf_counter() - t0
         jobs = drive_frame_jobs(drive, range(len(drive)), poses, prep, labels=False)
     except (KittiFormatError, CacheError, ValueError, FileNotFoundError) as exc:

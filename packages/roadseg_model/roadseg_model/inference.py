@@ -36,6 +36,7 @@ class LoadedModel:
     adi_norm: AdiNorm | None
     checkpoint: dict[str, Any]
     device: str
+    preprocessing: dict | None = None  # the training caches' contract (data.preprocessing); None: older checkpoint
 
 
 def load_model(path: str | Path, device: str = "cpu") -> LoadedModel:
@@ -55,7 +56,7 @@ def load_model(path: str | Path, device: str = "cpu") -> LoadedModel:
     except RuntimeError as exc:
         raise CheckpointError(f"{path}: weights do not fit configuration {cfg.name} ({exc})") from exc
     model.to(device).eval()
-    return LoadedModel(model, cfg, size, norm, ck, device)
+    return LoadedModel(model, cfg, size, norm, ck, device, conf.get("preprocessing"))
 
 
 def dataset_for(loaded: LoadedModel, paths: list[str | Path], targets: bool = True) -> CacheDataset:

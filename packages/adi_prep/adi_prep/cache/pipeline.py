@@ -27,7 +27,7 @@ import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from contextlib import nullcontext
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -102,6 +102,22 @@ class PrepConfig:
         if self.adi_mode == "plard":
             out.update({f"plard_{k}": v for k, v in asdict(self.plard).items()})
         return out
+
+
+def prep_config_from_params(params: dict) -> PrepConfig:
+    """The PrepConfig that wrote a cache, from its params (or a model's preprocessing record): adi_mode,
+    pose_source, adi_* and plard_* keys; the targets' parameters (normals_*) keep their defaults when absent."""
+    def sub(prefix: str, cls):
+        names = {f.name for f in fields(cls)}
+        vals = {k[len(prefix):]: v for k, v in params.items() if k.startswith(prefix) and k[len(prefix):] in names}
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in vals.items()})
+
+    try:
+        return PrepConfig(adi_mode=params.get("adi_mode", "temporal"), pose_source=params.get("pose_source",
+                          "smoother"), adi=sub("adi_", AdiParams), normals=sub("normals_", NormalParams),
+                          plard=sub("plard_", PlardParams))
+    except TypeError as exc:
+        raise ValueError(f"preprocessing parameters do not fit this version: {exc}") from None
 
 
 @dataclass

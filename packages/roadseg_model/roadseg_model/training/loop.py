@@ -37,6 +37,13 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler, Sampler
 
 from roadseg_model.data.cache_dataset import AdiNorm, CacheDataset, compute_adi_norm
+from roadseg_model.data.preprocessing import (
+    PreprocessingMismatch,
+    cache_contract,
+    describe,
+    differences,
+    training_contract,
+)
 from roadseg_model.inference import evaluate_dataset
 from roadseg_model.losses import compute_loss
 from roadseg_model.metrics.road import MetricError
@@ -280,7 +287,16 @@ def train(model_cfg: ModelConfig, tcfg: TrainConfig, train_paths: Sequence[str |
     val_ds = CacheDataset(val_paths, size=size, flip=False, modality=model_cfg.inputs, adi_norm=adi_norm)
     if len(train_ds) == 0:
         raise TrainingError("the training caches hold no frame")
-    config = {"model": model_cfg.to_dict(), "train": dataclasses.asdict(tcfg),
+    try:
+        preprocessing = (ck["config"].get("preprocessing") if ck is not None else None) or \
+            training_contract(train_paths)
+    except PreprocessingMismatch as exc:
+        raise TrainingError(str(exc)) from None
+    for vp in val_paths:
+        vdiff = differences(preprocessing, cache_contract(vp))
+        if vdiff:
+            say(f"warning: validation cache {vp} preprocessed differently from the training caches: {describe(vdiff)}")
+    config = {"model": model_cfg.to_dict(), "train": dataclasses.asdict(tcfg), "preprocessing": preprocessing,
               "adi_norm": adi_norm.to_dict() if adi_norm else None,
               "train_caches": [str(p) for p in train_paths], "val_caches": [str(p) for p in val_paths],
               "world_size": info.world_size, "pretrained": str(pretrained) if pretrained else None}
