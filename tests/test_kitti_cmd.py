@@ -102,12 +102,21 @@ def test_export_png(drive, tmp_path):
     res = run("export-png", out, "--out", tmp_path / "png")
     assert res.exit_code == 0, res.output
     files = sorted(p.name for p in (tmp_path / "png").iterdir())
-    assert len(files) == 12 and "0000000002_adi.png" in files
+    assert len(files) == 15 and "0000000002_adi.png" in files and "0000000002_adi_channels.png" in files
     img = cv2.imread(str(tmp_path / "png" / "0000000000_normals.png"))
     assert img.shape == (188, 621, 3)
     with h5py.File(out, "r") as f:
         invalid = ~f["normals_valid"][0]
     assert np.all(img[invalid] == 0) and img[~invalid].any()
+    # the ADI picture: sparse points drawn dilated (more lit pixels than points), a legend strip under the image
+    adi_img = cv2.imread(str(tmp_path / "png" / "0000000001_adi.png"))
+    with h5py.File(out, "r") as f:
+        n_points = int(f["adi_valid"][1].any(-1).sum())
+    assert adi_img.shape[0] > 188 and adi_img.shape[1] == 621
+    assert (adi_img[:188].max(-1) > 0).sum() > 1.5 * n_points
+    assert adi_img[188:].max() == 255  # legend text
+    panels = cv2.imread(str(tmp_path / "png" / "0000000001_adi_channels.png"))
+    assert panels.shape[0] > 3 * 188 and panels.shape[1] == 621
     res = run("export-png", tmp_path / "missing.h5", "--out", tmp_path / "png2")
     assert res.exit_code != 0 and "missing.h5" in res.output and "Traceback" not in res.output
 

@@ -88,3 +88,6 @@ def test_predict_from_a_raw_drive_runs_the_preprocessing(tmp_path):
     assert got == [f"road_{k:010d}.png" for k in range(2)]
     img = cv2.imread(str(out / got[0]), cv2.IMREAD_UNCHANGED)
     assert img.shape == (94, 310)  # native size of the 0.25-scaled image, not the network's 64x224
+    # the side-by-side picture: image, three ADI channels, prediction (with title strips), same width
+    panel = cv2.imread(str(out / "panels" / got[0]))
+    assert panel.shape[1] == 310 and panel.shape[0] > 5 * 94

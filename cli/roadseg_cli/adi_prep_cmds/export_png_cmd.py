@@ -14,9 +14,10 @@ import click
 @click.option("--frames", default=None, metavar="A:B", help="Frame positions A..B-1 of the cache (default all).")
 @click.option("--max-depth", type=float, default=80.0, show_default=True, help="Depth (m) at the end of the colormap.")
 def export_png(cache: Path, out: Path, frames: str | None, max_depth: float) -> None:
-    """Write <frame>_adi.png (channels t, t-1, t-2 as R, G, B, stretched so that the 99th percentile is white),
-    <frame>_depth.png (turbo colormap, black = unknown), <frame>_normals.png ((n + 1) / 2 as RGB, black = invalid)
-    and <frame>_rgb.png for each frame."""
+    """Write, for each frame: <frame>_adi.png (channels t, t-1, t-2 as R, G, B, points drawn 3x3, stretched so
+    that the 99th percentile is white, with a legend), <frame>_adi_channels.png (each channel in the turbo
+    colormap, with titles), <frame>_depth.png (turbo colormap, black = unknown), <frame>_normals.png
+    ((n + 1) / 2 as RGB, black = invalid) and <frame>_rgb.png."""
     from adi_prep.cache.export import export_pngs
     from adi_prep.cache.pipeline import parse_frames
     from adi_prep.cache.reader import cache_length

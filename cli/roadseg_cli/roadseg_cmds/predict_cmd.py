@@ -88,6 +88,22 @@ class _Writer:
             _write_png(self.out / "depth" / f"{stem}.png", depth_png(pred["depth"]))
         self.count += 1
 
+    def write_panel(self, name: str, rgb: np.ndarray, adi: np.ndarray | None, adi_valid: np.ndarray | None,
+                    pred: dict) -> None:
+        """OUT/panels/<name>: image, the ADI channels and the prediction one above the other, each titled."""
+        import cv2
+        from adi_prep.cache.export import adi_channel_panels, legend_strip
+
+        W = rgb.shape[1]
+        rows = [legend_strip(W, ["camera image (image_02)"]), rgb]
+        if adi is not None and adi_valid is not None:
+            rows.append(adi_channel_panels(adi, adi_valid))
+        if "road_prob" in pred:
+            rows += [legend_strip(W, ["road probability: green tint, alpha = 0.5 x p"]),
+                     overlay(rgb, pred["road_prob"])]
+        (self.out / "panels").mkdir(exist_ok=True)
+        _write_png(self.out / "panels" / name, cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR))
+
 
 def _check_bev_calib(calib: dict, where: str) -> None:
     tr = calib.get("Tr_cam_to_road")
@@ -120,6 +136,7 @@ def predict(ckpt, caches, drive, out, bev, batch_size, pose_source, adi_mode, al
     OUT/bev/<same name>         the same in bird's-eye view, 800x400 (--bev; submission format)
     OUT/depth/<same name>       uint16 depth x 256, 0 = none (models with task D)
     OUT/overlay/<same name>     road tinted green on the RGB image
+    OUT/panels/<same name>      raw drives: image, the three ADI channels (turbo) and the prediction, titled
     Prints the median time per frame, split into preprocessing (reading / ADI) and model.
     A raw drive is preprocessed with exactly the parameters of the model's training caches (ADI mode and
     parameters, pose source); caches or options that differ are refused unless --allow-preprocessing-mismatch.
@@ -244,7 +261,7 @@ def drive_prep_config(loaded, pose_source: str | None, adi_mode: str | None, all
         raise click.ClickException(f"the checkpoint's preprocessing record cannot be used: {exc}") from None
 
 
-def _predict_drive(loaded, drive_path: Path, writer: _Writer, prep, bev: bool):
+def _predict_drive(loaded, drive_path: Path, writer: _Writer, prep, bev: bool, panels: bool = True):
     import torch
     from roadseg_model.data.cache_dataset import frame_inputs
     from roadseg_model.inference import to_native
@@ -294,4 +311,8 @@ def _predict_drive(loaded, drive_path: Path, writer: _Writer, prep, bev: bool):
             prep_s.append(t2 - t1)
             model_s.append(t3 - t2)
             writer.write(output_name(job.frame_id, ""), pred, rec.rgb, None)
+            if panels:
+                writer.write_panel(output_name(job.frame_id, ""), rec.rgb,
+                                   rec.adi.astype(np.float32) if cfg.uses_lidar else None,
+                                   rec.adi_valid if cfg.uses_lidar else None, pred)
     return prep_s, model_s, pose_s
