@@ -126,3 +126,22 @@ def test_unreadable_files_name_the_path(tmp_path):
     torch.save([torch.zeros(1)], listy)
     with pytest.raises(PretrainedLoadError, match="expected a state dict"):
         load_pretrained(build_hrnet("hrnet_w18_small_v2"), listy)
+
+
+def test_safetensors_checkpoint_loads_the_same_weights_as_the_pth(tmp_path, keys_dir, small_ckpt):
+    """timm's model.safetensors (same names and shapes): read without pickle, the same weights as the .pth."""
+    from safetensors.torch import save_file
+
+    _, sd = small_ckpt
+    path = tmp_path / "model.safetensors"
+    save_file({k: v.contiguous() for k, v in sd.items()}, str(path))
+    a, b = build_hrnet("hrnet_w18_small_v2"), build_hrnet("hrnet_w18_small_v2")
+    rep = load_pretrained(a, path)
+    assert rep.ok, rep
+    load_pretrained(b, small_ckpt[0])
+    for (ka, va), (kb, vb) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
+        assert ka == kb and torch.equal(va, vb), ka
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"not a safetensors file")
+    with pytest.raises(PretrainedLoadError, match="bad.safetensors"):
+        load_pretrained(build_hrnet("hrnet_w18_small_v2"), bad)

@@ -79,14 +79,30 @@ class PretrainedReport:
 
 
 def read_checkpoint(path: str | Path) -> dict[str, Tensor]:
-    """The state dict in an HRNet checkpoint file (bare or under 'state_dict'), 'module.' prefixes stripped."""
+    """The state dict in an HRNet checkpoint file (bare or under 'state_dict'), 'module.' prefixes stripped.
+
+    ``.pth`` / ``.pt``: torch.load with weights_only=True (never arbitrary pickles). ``.safetensors`` (timm's
+    Hugging Face checkpoints of hrnet_w18_small_v2 / hrnet_w32, model.safetensors: the same key names and
+    shapes as the official files): read with the safetensors package, no pickle at all.
+    """
     path = Path(path)
     if not path.is_file():
         raise PretrainedLoadError(f"{path}: no such checkpoint file")
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # unpickling / zip errors come as many types
-        raise PretrainedLoadError(f"{path}: not a torch checkpoint loadable with weights_only=True ({exc})") from exc
+    if path.suffix == ".safetensors":
+        try:
+            from safetensors.torch import load_file
+        except ImportError as exc:  # pragma: no cover - safetensors is a dependency
+            raise PretrainedLoadError(f"{path}: reading .safetensors needs the safetensors package") from exc
+        try:
+            obj = load_file(str(path), device="cpu")
+        except Exception as exc:  # safetensors raises its own SafetensorError / OSError types
+            raise PretrainedLoadError(f"{path}: not a readable safetensors file ({exc})") from exc
+    else:
+        try:
+            obj = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # unpickling / zip errors come as many types
+            raise PretrainedLoadError(f"{path}: not a torch checkpoint loadable with weights_only=True "
+                                      f"({exc})") from exc
     if isinstance(obj, Mapping) and "state_dict" in obj and isinstance(obj["state_dict"], Mapping):
         obj = obj["state_dict"]
     if not isinstance(obj, Mapping):
