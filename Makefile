@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 OUT ?= runs/demo
 PYTEST_ARGS ?=
 
-.PHONY: install test test-slow demo bench bench-quick lint format clean
+.PHONY: install test test-slow demo bench bench-quick lint format clean paper
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -26,6 +26,14 @@ test-slow: $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/python -m roadseg_cli.demo --out $(OUT)
+
+# the paper's recipe on a KITTI folder (docs/kitti.md): make paper KITTI=/data/kitti [PAPER_OUT=runs/paper]
+# [PAPER_ARGS="--pretrained hrnetv2_w32_imagenet_pretrained.pth"]
+PAPER_OUT ?= runs/paper
+PAPER_ARGS ?=
+paper: $(STAMP)
+	@test -n "$(KITTI)" || (echo "usage: make paper KITTI=<folder with data_road/ and the raw drives>"; exit 2)
+	$(BIN)/roadseg paper --kitti "$(KITTI)" --out "$(PAPER_OUT)" $(PAPER_ARGS)
 
 bench: $(STAMP)
 	$(BIN)/python -m roadseg_cli.bench --out bench

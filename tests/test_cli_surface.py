@@ -10,8 +10,8 @@ from click.testing import CliRunner
 from roadseg_cli.adi_prep_main import main as adi_prep_main
 from roadseg_cli.roadseg_main import main as roadseg_main
 
-ADI_PREP_COMMANDS = ["synth", "inspect", "poses", "kitti", "road", "export-png"]
-ROADSEG_COMMANDS = ["summary", "train", "eval", "predict", "export", "ablate"]
+ADI_PREP_COMMANDS = ["synth", "inspect", "poses", "poses-fleet", "kitti", "road", "export-png"]
+ROADSEG_COMMANDS = ["summary", "train", "eval", "predict", "export", "ablate", "paper"]
 
 
 @pytest.mark.parametrize("name", ADI_PREP_COMMANDS)

@@ -2,7 +2,7 @@
 
 import click
 
-from roadseg_cli.roadseg_cmds import ablate_cmd, eval_cmd, export_cmd, predict_cmd, summary_cmd, train_cmd
+from roadseg_cli.roadseg_cmds import ablate_cmd, eval_cmd, export_cmd, paper_cmd, predict_cmd, summary_cmd, train_cmd
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -17,6 +17,7 @@ main.add_command(eval_cmd.eval_)
 main.add_command(predict_cmd.predict)
 main.add_command(export_cmd.export)
 main.add_command(ablate_cmd.ablate)
+main.add_command(paper_cmd.paper)
 
 if __name__ == "__main__":
     main()
