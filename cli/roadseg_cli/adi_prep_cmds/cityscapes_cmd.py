@@ -9,6 +9,7 @@ from adi_prep.adi.formula import AdiParams
 from adi_prep.cache.cityscapes import CITY_SPLITS, KITTI_FOCAL_PX, RESOLUTIONS
 
 from roadseg_cli.adi_prep_cmds.kitti_cmd import progress_factory, run_and_report
+from roadseg_cli.options import POSITIVE
 
 
 @click.command("cityscapes")
@@ -23,7 +24,7 @@ from roadseg_cli.adi_prep_cmds.kitti_cmd import progress_factory, run_and_report
               help="Stereo depths beyond this (m) are left out of the input and the targets.")
 @click.option("--window", default=f"{AdiParams().window_h}x{AdiParams().window_w}", show_default=True,
               help="ADI window HxW in pixels (odd).")
-@click.option("--adi-scale", type=float, default=AdiParams().scale_m_per_px, show_default=True,
+@click.option("--adi-scale", type=POSITIVE, default=AdiParams().scale_m_per_px, show_default=True,
               help=f"V (m/px) that maps to 1 at focal length {KITTI_FOCAL_PX} px (scaled by that / fx).")
 @click.option("--workers", type=click.IntRange(1), default=1, show_default=True,
               help="Worker processes computing frames (the parent writes).")

@@ -11,6 +11,8 @@ from adi_prep.adi.formula import AdiParams
 from adi_prep.adi.multi import ADI_MODES
 from adi_prep.cache.pipeline import POSE_SOURCES, PrepConfig
 
+from roadseg_cli.options import NON_NEGATIVE, POSITIVE
+
 
 def adi_options(f: Callable) -> Callable:
     """The ADI parameter options shared by `kitti` and `road`."""
@@ -24,11 +26,11 @@ def adi_options(f: Callable) -> Callable:
                           "the synthetic drives' groundtruth/poses_imu.txt."),
         click.option("--window", default=f"{d.window_h}x{d.window_w}", show_default=True,
                      help="ADI window HxW in pixels (odd)."),
-        click.option("--max-3d-dist", type=float, default=d.max_3d_dist_m, show_default=True,
+        click.option("--max-3d-dist", type=NON_NEGATIVE, default=d.max_3d_dist_m, show_default=True,
                      help="3-D closeness threshold (m), constant part."),
-        click.option("--max-3d-dist-rel", type=float, default=d.max_3d_dist_rel, show_default=True,
+        click.option("--max-3d-dist-rel", type=NON_NEGATIVE, default=d.max_3d_dist_rel, show_default=True,
                      help="3-D closeness threshold, part proportional to the range."),
-        click.option("--adi-scale", type=float, default=d.scale_m_per_px, show_default=True,
+        click.option("--adi-scale", type=POSITIVE, default=d.scale_m_per_px, show_default=True,
                      help="V (m/px) that maps to 1 (values above saturate)."),
         click.option("--timestamp-fallback", type=click.Choice(["none", "oxts"]), default="none", show_default=True,
                      help="A bad velodyne_points/timestamps.txt (garbled, repeated, backwards, wrong count) stops the "

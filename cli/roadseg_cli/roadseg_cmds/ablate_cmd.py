@@ -6,6 +6,8 @@ from pathlib import Path
 
 import click
 
+from roadseg_cli.options import POSITIVE
+
 
 @click.command("ablate")
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
@@ -14,7 +16,7 @@ import click
               help="Synthetic road frames per category (um, umm, uu), split 70/30.")
 @click.option("--epochs", default=8, show_default=True, type=click.IntRange(1))
 @click.option("--batch-size", default=4, show_default=True, type=click.IntRange(1))
-@click.option("--lr", default=5e-4, show_default=True, type=float)
+@click.option("--lr", default=5e-4, show_default=True, type=POSITIVE)
 @click.option("--height", default=96, show_default=True, type=int, help="Training height (multiple of 32).")
 @click.option("--width", default=320, show_default=True, type=int, help="Training width (multiple of 32).")
 @click.option("--backbone", default="hrnet_w18_small_v2", show_default=True)

@@ -57,7 +57,7 @@ def _warn_preprocessing(loaded, caches) -> None:
               help="Cache(s) with labels to evaluate on; repeat for several.")
 @click.option("--bev", is_flag=True, help="Also evaluate in bird's-eye view (needs calib/Tr_cam_to_road).")
 @click.option("--json", "json_path", default=None, type=click.Path(dir_okay=False), help="Write the metrics here.")
-@click.option("--batch-size", default=4, show_default=True, type=int)
+@click.option("--batch-size", default=4, show_default=True, type=click.IntRange(1))
 @click.option("--device", default=None, type=click.Choice(["cpu", "cuda"]), help="Default: CUDA when available.")
 def eval_(ckpt, caches, bev, json_path, batch_size, device) -> None:
     """Evaluate a checkpoint at the original image size with the KITTI road devkit's definitions.

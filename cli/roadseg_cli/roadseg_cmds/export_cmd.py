@@ -10,8 +10,8 @@ import click
 @click.option("--format", "fmt", default="torchscript", show_default=True,
               type=click.Choice(["torchscript", "onnx"]), help="onnx needs the 'onnx' and 'onnxruntime' packages.")
 @click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="Output file (.pt / .onnx).")
-@click.option("--height", default=None, type=int, help="Input height (default: the training height).")
-@click.option("--width", default=None, type=int, help="Input width (default: the training width).")
+@click.option("--height", default=None, type=click.IntRange(32), help="Input height (default: the training height).")
+@click.option("--width", default=None, type=click.IntRange(32), help="Input width (default: the training width).")
 def export(ckpt, fmt, out, height, width) -> None:
     """Trace the model (final outputs as a tuple in task order), save it and check it on a sample.
 

@@ -118,7 +118,8 @@ def _check_bev_calib(calib: dict, where: str) -> None:
               help="A raw KITTI drive (<date>_drive_<n>_sync): preprocessed on the fly.")
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Output directory.")
 @click.option("--bev", is_flag=True, help="Also write bird's-eye-view probability PNGs (needs Tr_cam_to_road).")
-@click.option("--batch-size", default=4, show_default=True, type=int, help="Frames per forward pass (--data).")
+@click.option("--batch-size", default=4, show_default=True, type=click.IntRange(1),
+              help="Frames per forward pass (--data).")
 @click.option("--pose-source", default=None, type=click.Choice(["smoother", "filter", "oxts", "groundtruth"]),
               help="Poses for the temporal ADI of a raw drive (default: the training caches' pose source).")
 @click.option("--adi", "adi_mode", default=None, type=click.Choice(["temporal", "standard", "plard"]),

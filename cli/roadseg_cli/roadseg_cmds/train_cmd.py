@@ -6,6 +6,8 @@ from pathlib import Path
 
 import click
 
+from roadseg_cli.options import NON_NEGATIVE, POSITIVE
+
 
 @click.command("train")
 @click.option("--train", "train_caches", multiple=True, required=True, type=click.Path(dir_okay=False),
@@ -16,22 +18,24 @@ import click
               "not needed with --resume.")
 @click.option("--out", "run_dir", required=True, type=click.Path(file_okay=False),
               help="Run directory: config.json, last.pt, best.pt, metrics.csv/json, curves.png.")
-@click.option("--epochs", default=100, show_default=True, type=int)
-@click.option("--batch-size", default=4, show_default=True, type=int, help="Per process.")
-@click.option("--lr", default=1e-4, show_default=True, type=float, help="Adam learning rate (poly schedule, 0.9).")
-@click.option("--weight-decay", default=1e-4, show_default=True, type=float)
+@click.option("--epochs", default=100, show_default=True, type=click.IntRange(1))
+@click.option("--batch-size", default=4, show_default=True, type=click.IntRange(1), help="Per process.")
+@click.option("--lr", default=1e-4, show_default=True, type=POSITIVE, help="Adam learning rate (poly schedule, 0.9).")
+@click.option("--weight-decay", default=1e-4, show_default=True, type=NON_NEGATIVE)
 @click.option("--backbone", default=None, help="Override the configuration's backbone (e.g. hrnet_w18_small_v2).")
 @click.option("--pretrained", default=None, type=click.Path(dir_okay=False),
               help="Official HRNet ImageNet checkpoint for the backbone(s), loaded with weights_only=True.")
-@click.option("--alpha", default=None, type=float, help="Override the LiDAR fusion weight alpha.")
+@click.option("--alpha", default=None, type=NON_NEGATIVE, help="Override the LiDAR fusion weight alpha.")
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--amp/--no-amp", default=False, show_default=True, help="Mixed precision (CUDA only).")
-@click.option("--workers", default=2, show_default=True, type=int, help="DataLoader worker processes.")
-@click.option("--height", default=384, show_default=True, type=int, help="Network input height (multiple of 32).")
-@click.option("--width", default=1280, show_default=True, type=int, help="Network input width (multiple of 32).")
+@click.option("--workers", default=2, show_default=True, type=click.IntRange(0), help="DataLoader worker processes.")
+@click.option("--height", default=384, show_default=True, type=click.IntRange(32),
+              help="Network input height (multiple of 32).")
+@click.option("--width", default=1280, show_default=True, type=click.IntRange(32),
+              help="Network input width (multiple of 32).")
 @click.option("--flip/--no-flip", default=True, show_default=True, help="Random horizontal flips.")
-@click.option("--max-steps-per-epoch", default=None, type=int, help="Cap the iterations of an epoch.")
-@click.option("--checkpoint-every", default=None, type=int,
+@click.option("--max-steps-per-epoch", default=None, type=click.IntRange(1), help="Cap the iterations of an epoch.")
+@click.option("--checkpoint-every", default=None, type=click.IntRange(1),
               help="Also write last.pt every N steps inside an epoch (Ctrl-C/SIGTERM always save the current step).")
 @click.option("--precise-bn-batches", default=32, show_default=True, type=click.IntRange(0),
               help="Recompute BatchNorm statistics over this many training batches before each validation "

@@ -50,6 +50,11 @@ def describe_cache(path: str | Path) -> str:
                          + "/".join(f"{c:.1%}" for c in st["adi_coverage"])
                          + f", depth {st['depth_coverage']:.1%}, normals {st['normals_coverage']:.1%}, "
                          f"road {st['road_fraction']:.1%}, evaluated {st['evaluated_fraction']:.1%}")
+        left_out = json.loads(_s(f.attrs.get("left_out", "[]")))
+        if left_out:
+            lines.append(f"  left out by --skip-bad ({len(left_out)}): " + ", ".join(left_out[:20])
+                         + (" ..." if len(left_out) > 20 else "") + " (the reasons are under problems; rerun the "
+                         "same command after fixing the inputs to retry them)")
         problems = json.loads(_s(f.attrs.get("problems", "[]")))
         if problems:
             lines.append(f"  problems ({len(problems)}):")

@@ -177,6 +177,20 @@ class RunSummary:
 
 
 # ---- per-frame computation ------------------------------------------------------------------------------------
+#: a scan with fewer points is empty or truncated, not data: a real HDL-64E sweep has ~120,000, the synthetic
+#: world's smallest test drives ~1,000 (README "Data layout")
+MIN_SCAN_POINTS = 100
+
+
+def _read_scan(path: Path) -> np.ndarray:
+    """A scan with at least MIN_SCAN_POINTS points (KittiFormatError naming the file otherwise)."""
+    pts = read_velodyne_bin(path)
+    if len(pts) < MIN_SCAN_POINTS:
+        what = "an empty file" if len(pts) == 0 else f"only {len(pts)} points"
+        raise KittiFormatError(path, f"{what} (a scan needs at least {MIN_SCAN_POINTS}): empty or truncated scan")
+    return pts
+
+
 def _read_channel(candidates: list[tuple[Path, np.ndarray]], skip_bad: bool, notes: list[str],
                   cache: dict) -> tuple[np.ndarray, np.ndarray, Path] | None:
     """The first readable candidate scan of a channel (only the first one unless skip_bad)."""
@@ -184,7 +198,7 @@ def _read_channel(candidates: list[tuple[Path, np.ndarray]], skip_bad: bool, not
         key = str(path)
         try:
             if key not in cache:
-                cache[key] = read_velodyne_bin(path)
+                cache[key] = _read_scan(path)
             if j:
                 notes.append(f"{candidates[0][0]}: unreadable, channel uses {path} instead")
             return cache[key], T, path
@@ -502,6 +516,9 @@ def run_kitti(drive_path: str | Path, out: str | Path, config: PrepConfig, frame
                          compression=compression)
     summary = RunSummary(out=Path(out), total=len(jobs), resumed=writer.resumed, problems=list(problems),
                          up_to_date=writer.up_to_date)
+    if writer.retrying:
+        summary.notes.append(f"{len(writer.retrying)} frame(s) left out by an earlier --skip-bad run are tried again "
+                             f"({', '.join(writer.retrying[:5])}{' ...' if len(writer.retrying) > 5 else ''})")
     if writer.up_to_date:
         return summary
     try:
@@ -533,6 +550,36 @@ def split_road_frames(dataset, split: str) -> list:
     return out
 
 
+def _check_labelled_frames(dataset, frames: list, split: str, skip_bad: bool, problems: list[str]) -> list:
+    """Train / val frames need their ground truth, and ground truth needs its image: an error naming the file,
+    or with skip_bad the frame left out and reported (a missing label would silently drop a category)."""
+    if split == "test":
+        return frames
+    gt_dir = dataset.split_dir / "gt_image_2"
+    names = {f.name for f in dataset}
+    orphans = []
+    if gt_dir.is_dir():
+        for path in sorted(gt_dir.glob("*_road_*.png")):
+            cat, _, idx = path.stem.partition("_road_")
+            if cat in dataset.categories and f"{cat}_{idx}" not in names:
+                orphans.append(dataset.split_dir / "image_2" / f"{cat}_{idx}.png")
+    for img in orphans:
+        if not skip_bad:
+            raise PipelineError(img, "image not found, but its road ground truth exists (a frame of a labelled "
+                                     "split; --skip-bad leaves it out and reports it)")
+        problems.append(f"left out {img.stem}: {img}: image not found (its ground truth exists)")
+    kept = []
+    for f in frames:
+        if f.has_ground_truth:
+            kept.append(f)
+            continue
+        if not skip_bad:
+            raise PipelineError(f.gt_path, f"road ground truth of {f.name} not found (a frame of the labelled "
+                                           f"{split!r} split; --skip-bad leaves it out and reports it)")
+        problems.append(f"left out {f.name}: {f.gt_path}: road ground truth not found")
+    return kept
+
+
 def _png_size(path: Path) -> tuple[int, int]:
     """(H, W) from a PNG header (no decoding); falls back to decoding for other files."""
     with open(path, "rb") as fh:
@@ -559,11 +606,12 @@ def run_road(road_root: str | Path, out: str | Path, split: str, config: PrepCon
     except KittiFormatError as exc:
         raise PipelineError(exc.path, exc.problem) from None
     frames = split_road_frames(dataset, split)
+    problems: list[str] = []
+    frames = _check_labelled_frames(dataset, frames, split, skip_bad, problems)
     si, sn = parse_shard(shard)
     frames = [f for j, f in enumerate(frames) if j % sn == si]
     if not frames:
         raise PipelineError(dataset.split_dir, f"no frames in split {split!r} (shard {shard!r})")
-    problems: list[str] = []
     sizes = []
     for f in frames:
         try:
@@ -636,6 +684,9 @@ def run_road(road_root: str | Path, out: str | Path, split: str, config: PrepCon
                          overwrite=overwrite, compression=compression)
     summary = RunSummary(out=Path(out), total=len(frames), resumed=writer.resumed, problems=problems,
                          up_to_date=writer.up_to_date)
+    if writer.retrying:
+        summary.notes.append(f"{len(writer.retrying)} frame(s) left out by an earlier --skip-bad run are tried again "
+                             f"({', '.join(writer.retrying[:5])}{' ...' if len(writer.retrying) > 5 else ''})")
     if n_temporal and config.adi_mode == "temporal":
         summary.notes.append(f"{n_temporal} of {len(frames)} frames with 3-channel ADIs through the mapping, "
                              "the rest standard ADIs")

@@ -120,6 +120,21 @@ def _check_same(path: Path, f: h5py.File, params_json: str, frame_ids: list[str]
     return None
 
 
+def left_out_frames(path: str | Path) -> list[str]:
+    """Frame ids a complete cache was written without (an earlier --skip-bad run left them out)."""
+    try:
+        with h5py.File(path, "r") as f:
+            raw = f.attrs.get("left_out", "[]")
+    except OSError:
+        return []
+    raw = raw.decode() if isinstance(raw, bytes) else str(raw)
+    try:
+        out = json.loads(raw)
+    except json.JSONDecodeError:
+        return []
+    return [str(x) for x in out] if isinstance(out, list) else []
+
+
 class CacheWriter:
     """Write (or resume) one cache file; see the module docstring for the rules."""
 
@@ -135,13 +150,19 @@ class CacheWriter:
         self.params_json = canonical_params(params)
         self.up_to_date = False
         self.resumed = 0
+        self.retrying: list[str] = []  # frames an earlier --skip-bad run left out, tried again now
         self.file: h5py.File | None = None
         if self.n == 0:
             raise CacheError(self.out, "no frames to write")
         if self.out.exists():
             problem = self._inspect_existing(self.out, complete_expected=True)
-            if problem is None and not overwrite:
+            self.retrying = left_out_frames(self.out) if problem is None else []
+            if problem is None and not overwrite and not self.retrying:
                 self.up_to_date = True
+                return
+            if self.retrying and not overwrite and not self.partial.exists():
+                # a fresh partial; the complete cache stays in place until the new one replaces it
+                self._create(categories, source_paths, compression)
                 return
             if problem is not None and not overwrite:
                 raise CacheError(self.out, f"exists and was {problem}; pass --overwrite to replace it")
@@ -268,6 +289,8 @@ class CacheWriter:
         with h5py.File(tmp, "w") as g:
             _copy_frames(f, g, keep)
             g.attrs["complete"] = True
+            # the frames left out (by --skip-bad): `inspect` lists them and a rerun retries them
+            g.attrs["left_out"] = json.dumps([self.frame_ids[i] for i in np.flatnonzero(~written)])
         f.close()
         self.file = None
         os.replace(tmp, self.out)

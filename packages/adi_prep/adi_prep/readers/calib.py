@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from adi_prep.readers.errors import KittiFormatError, KittiMissingError
+from adi_prep.readers.errors import KittiFormatError, read_kitti_text
 
 RAW_CALIB_FILES = ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt", "calib_imu_to_velo.txt")
 ROAD_CALIB_KEYS = ("P0", "P1", "P2", "P3", "R0_rect", "Tr_velo_to_cam", "Tr_imu_to_velo", "Tr_cam_to_road")
@@ -24,10 +24,7 @@ ROAD_CALIB_KEYS = ("P0", "P1", "P2", "P3", "R0_rect", "Tr_velo_to_cam", "Tr_imu_
 def read_calib_file(path: str | Path, required: Iterable[str] = ()) -> dict[str, np.ndarray]:
     """Read 'KEY: numbers' lines -> {key: 1-D float64}; non-numeric lines are skipped; missing keys raise."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise KittiMissingError(path, "calibration file not found") from None
+    text = read_kitti_text(path, "calibration file")
     out: dict[str, np.ndarray] = {}
     for lineno, line in enumerate(text.splitlines(), start=1):
         if ":" not in line:

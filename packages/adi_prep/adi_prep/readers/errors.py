@@ -25,3 +25,21 @@ class KittiMissingError(KittiFormatError, FileNotFoundError):
 
     def __str__(self) -> str:
         return f"{self.path}: {self.problem}"
+
+
+def read_kitti_text(path: str | Path, what: str) -> str:
+    """The text of a KITTI text file; a missing file, an unreadable one or undecodable bytes raise errors that
+    name the file (and the byte offset), never a bare OSError or UnicodeDecodeError."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise KittiMissingError(path, f"{what} not found") from None
+    except IsADirectoryError:
+        raise KittiFormatError(path, f"is a folder, not a {what}") from None
+    except OSError as exc:
+        raise KittiFormatError(path, f"cannot read the {what} ({exc.strerror or exc})") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise KittiFormatError(path, f"byte {exc.start}: not UTF-8 text ({exc.reason}): a damaged {what}?") from None

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from adi_prep.readers.errors import KittiFormatError, KittiMissingError
+from adi_prep.readers.errors import KittiFormatError, KittiMissingError, read_kitti_text
 from adi_prep.readers.timestamps import NS_PER_S, check_timestamps, read_timestamps, write_timestamps
 
 OXTS_FIELDS: tuple[str, ...] = (
@@ -140,10 +140,7 @@ def _is_float(token: str) -> bool:
 def read_oxts_file(path: str | Path) -> np.ndarray:
     """Read one OXTS data file -> (30,) float64."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise KittiMissingError(path, "OXTS data file not found") from None
+    text = read_kitti_text(path, "OXTS data file")
     return parse_oxts_text(text, path)
 
 

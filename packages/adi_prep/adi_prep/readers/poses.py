@@ -6,16 +6,13 @@ from pathlib import Path
 
 import numpy as np
 
-from adi_prep.readers.errors import KittiFormatError, KittiMissingError
+from adi_prep.readers.errors import KittiFormatError, read_kitti_text
 
 
 def read_poses_txt(path: str | Path) -> np.ndarray:
     """Read a poses file -> (N, 4, 4) float64 (bottom row 0 0 0 1); a line without 12 finite numbers raises."""
     path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except FileNotFoundError:
-        raise KittiMissingError(path, "poses file not found") from None
+    lines = read_kitti_text(path, "poses file").splitlines()
     while lines and not lines[-1].strip():
         lines.pop()
     out = np.tile(np.eye(4), (len(lines), 1, 1))

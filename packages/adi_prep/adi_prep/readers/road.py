@@ -23,7 +23,7 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 
 from adi_prep.readers.calib import RoadCalib, read_road_calib
-from adi_prep.readers.errors import KittiFormatError, KittiMissingError
+from adi_prep.readers.errors import KittiFormatError, KittiMissingError, read_kitti_text
 from adi_prep.readers.images import read_image
 from adi_prep.readers.velodyne import POINT_BYTES, read_velodyne_bin
 
@@ -240,10 +240,7 @@ class RoadDataset:
 def read_road_mapping(path: str | Path) -> dict[tuple[str, str], tuple[str, int]]:
     """Read a road-to-raw mapping file -> {(split, frame_name): (raw_drive_rel_path, frame_index)}."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise KittiMissingError(path, "road mapping file not found") from None
+    text = read_kitti_text(path, "road mapping file")
     out: dict[tuple[str, str], tuple[str, int]] = {}
     for lineno, line in enumerate(text.splitlines(), start=1):
         content = line.split("#", 1)[0].strip()

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from adi_prep.readers.errors import KittiFormatError, KittiMissingError
+from adi_prep.readers.errors import KittiFormatError, read_kitti_text
 
 NS_PER_S = 1_000_000_000
 _EPOCH_ORDINAL = _dt.date(1970, 1, 1).toordinal()
@@ -51,10 +51,7 @@ def format_timestamp(ns: int) -> str:
 def read_timestamps(path: str | Path) -> np.ndarray:
     """Read a KITTI timestamps file -> (N,) int64 ns; a malformed line raises KittiFormatError with its number."""
     path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except FileNotFoundError:
-        raise KittiMissingError(path, "timestamps file not found") from None
+    lines = read_kitti_text(path, "timestamps file").splitlines()
     while lines and not lines[-1].strip():  # a trailing newline / blank tail is harmless
         lines.pop()
     out = np.empty(len(lines), dtype=np.int64)

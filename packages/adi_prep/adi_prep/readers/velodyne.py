@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from adi_prep.readers.errors import KittiFormatError, KittiMissingError
+from adi_prep.readers.errors import KittiFormatError, KittiMissingError, read_kitti_text
 
 POINT_BYTES = 16
 
@@ -42,10 +42,7 @@ def write_velodyne_bin(path: str | Path, points: np.ndarray) -> None:
 def read_velodyne_txt(path: str | Path) -> np.ndarray:
     """Read a text scan (one 'x y z reflectance' line per point) -> (M, 4) float32; other line shapes raise."""
     path = Path(path)
-    try:
-        lines = [line.split() for line in path.read_text().splitlines() if line.strip()]
-    except FileNotFoundError:
-        raise KittiMissingError(path, "velodyne scan not found") from None
+    lines = [line.split() for line in read_kitti_text(path, "velodyne scan").splitlines() if line.strip()]
     bad = next((i for i, tokens in enumerate(lines) if len(tokens) != 4), None)
     if bad is not None:
         raise KittiFormatError(path, f"line {bad + 1}: expected 4 numbers (x y z reflectance), found {len(lines[bad])}")

@@ -339,3 +339,15 @@ class CacheDataset(Dataset):
         norm = json.dumps(self.adi_norm.to_dict()) if self.adi_norm else "-"
         return (f"{len(self)} frames from {len(self.paths)} cache(s), size {self.size[0]}x{self.size[1]}, "
                 f"modality {self.modality}, ADI norm {norm}")
+
+
+def cache_has_labels(path: str | Path, sample: int = 3) -> bool:
+    """Whether a cache holds road labels: some evaluated pixel (0 or 1) in one of its first ``sample`` frames."""
+    try:
+        with h5py.File(path, "r") as f:
+            if "label" not in f:
+                return False
+            lab = f["label"]
+            return any(bool((lab[i] != 255).any()) for i in range(min(sample, lab.shape[0])))
+    except OSError as exc:
+        raise DataError(f"{path}: not a readable HDF5 file ({exc})") from exc

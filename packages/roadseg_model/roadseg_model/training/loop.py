@@ -36,7 +36,7 @@ import torch
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler, Sampler
 
-from roadseg_model.data.cache_dataset import AdiNorm, CacheDataset, compute_adi_norm
+from roadseg_model.data.cache_dataset import AdiNorm, CacheDataset, cache_has_labels, compute_adi_norm
 from roadseg_model.data.preprocessing import (
     PreprocessingMismatch,
     cache_contract,
@@ -287,6 +287,11 @@ def train(model_cfg: ModelConfig, tcfg: TrainConfig, train_paths: Sequence[str |
     val_ds = CacheDataset(val_paths, size=size, flip=False, modality=model_cfg.inputs, adi_norm=adi_norm)
     if len(train_ds) == 0:
         raise TrainingError("the training caches hold no frame")
+    for role, paths in (("training", train_paths), ("validation", val_paths)):
+        for p in paths:
+            if not cache_has_labels(p):
+                raise TrainingError(f"{p}: no road labels (every pixel 'not evaluated', e.g. a raw-drive cache): "
+                                    f"it cannot be a {role} cache")
     try:
         preprocessing = (ck["config"].get("preprocessing") if ck is not None else None) or \
             training_contract(train_paths)

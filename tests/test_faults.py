@@ -1,0 +1,163 @@
+"""Fault matrix, fast cases: bad inputs and damaged outputs a hostile user meets, each a clear error or a
+reported, recoverable outcome (never a traceback, never silently wrong data). `make faults` runs them all."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from adi_prep.cache.fakedrive import FakeDriveConfig, write_fake_drive
+from click.testing import CliRunner
+from roadseg_cli.adi_prep_main import main as adi_prep
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory) -> Path:
+    return write_fake_drive(tmp_path_factory.mktemp("raw"), FakeDriveConfig(n_frames=3, n_azimuth=600,
+                                                                             image_scale=0.25))
+
+
+def copy_drive(src: Path, dst_root: Path) -> Path:
+    """A copy of a drive (and its date folder's calibration) that a test may damage."""
+    date = dst_root / src.parent.name
+    date.mkdir(parents=True)
+    for f in src.parent.glob("calib_*.txt"):
+        shutil.copy(f, date / f.name)
+    return Path(shutil.copytree(src, date / src.name))
+
+
+def run(main, *args):
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+def clean_error(res, *needles: str) -> None:
+    """Exit 1 with a message holding every needle and no traceback."""
+    assert res.exit_code == 1, res.output
+    assert "Traceback" not in res.output and res.exception is None or isinstance(res.exception, SystemExit)
+    for n in needles:
+        assert n in res.output, (n, res.output)
+
+
+# ---- 9: undecodable bytes in text inputs name the file and the byte offset ------------------------------------
+
+
+@pytest.mark.parametrize("which", ["oxts/data/0000000001.txt", "oxts/timestamps.txt", "../calib_velo_to_cam.txt",
+                                   "velodyne_points/timestamps.txt"])
+def test_non_utf8_text_input_names_file_and_byte(drive, tmp_path, which):
+    d = copy_drive(drive, tmp_path)
+    path = (d / which).resolve()
+    data = path.read_bytes()
+    path.write_bytes(data[:10] + b"\xff\xfe" + data[10:])
+    # inspect lists it among the drive's problems (or stops on it); kitti stops on it
+    res = run(adi_prep, "inspect", d)
+    assert res.exit_code in (0, 1) and "Traceback" not in res.output and not isinstance(res.exception, UnicodeError)
+    assert path.name in res.output and "byte 10" in res.output and "UTF-8" in res.output
+    res = run(adi_prep, "kitti", "--drive", d, "--out", tmp_path / "c.h5", "--pose-source", "oxts")
+    clean_error(res, path.name, "byte 10", "UTF-8")
+
+
+# ---- 14: numeric options are validated by click: a usage error, not a traceback -----------------------------
+
+
+@pytest.mark.parametrize("args", [["train", "--train", "x.h5", "--val", "x.h5", "--out", "r", "--workers", "-1"],
+                                  ["train", "--train", "x.h5", "--val", "x.h5", "--out", "r", "--lr", "nan"],
+                                  ["train", "--train", "x.h5", "--val", "x.h5", "--out", "r", "--lr", "-1e-4"],
+                                  ["train", "--train", "x.h5", "--val", "x.h5", "--out", "r", "--epochs", "0"],
+                                  ["eval", "--ckpt", "x.pt", "--data", "x.h5", "--batch-size", "0"],
+                                  ["eval", "--ckpt", "x.pt", "--data", "x.h5", "--batch-size", "-1"],
+                                  ["predict", "--ckpt", "x.pt", "--data", "x.h5", "--out", "o", "--batch-size", "0"]])
+def test_bad_numbers_are_usage_errors(args):
+    from roadseg_cli.roadseg_main import main as roadseg
+
+    res = run(roadseg, *args)
+    assert res.exit_code == 2, res.output  # click's usage error
+    assert "Invalid value" in res.output and "Traceback" not in res.output
+
+
+@pytest.mark.parametrize("opt,val", [("--adi-scale", "nan"), ("--adi-scale", "0"), ("--max-3d-dist", "-1"),
+                                     ("--max-3d-dist-rel", "inf")])
+def test_bad_adi_numbers_are_usage_errors(drive, tmp_path, opt, val):
+    res = run(adi_prep, "kitti", "--drive", drive, "--out", tmp_path / "c.h5", opt, val)
+    assert res.exit_code == 2 and "Invalid value" in res.output, res.output
+
+
+# ---- 8 / 13: empty scans are errors; --skip-bad records what it left out and a rerun retries it -------------
+
+
+def test_empty_scan_stops_or_is_left_out_recorded_and_retried(drive, tmp_path):
+    d = copy_drive(drive, tmp_path)
+    scan = d / "velodyne_points" / "data" / "0000000001.bin"
+    good = scan.read_bytes()
+    scan.write_bytes(b"")
+    out = tmp_path / "c.h5"
+    res = run(adi_prep, "kitti", "--drive", d, "--out", out, "--pose-source", "groundtruth", "--adi", "standard")
+    clean_error(res, scan.name, "empty")
+    res = run(adi_prep, "kitti", "--drive", d, "--out", out, "--pose-source", "groundtruth", "--adi", "standard",
+              "--skip-bad")
+    assert res.exit_code == 0, res.output
+    assert "1 left out" in res.output
+    with h5py.File(out, "r") as f:
+        assert [x.decode() for x in f["frame_ids"][()]] == ["0000000000", "0000000002"]
+        assert "0000000001" in f.attrs["left_out"] and "empty" in f.attrs["problems"]
+    res = run(adi_prep, "inspect", out)
+    assert "left out by --skip-bad (1): 0000000001" in res.output
+    # the input fixed, the same command retries the frame instead of calling the cache complete
+    scan.write_bytes(good)
+    res = run(adi_prep, "kitti", "--drive", d, "--out", out, "--pose-source", "groundtruth", "--adi", "standard",
+              "--skip-bad")
+    assert res.exit_code == 0, res.output
+    assert "tried again" in res.output and "nothing to do" not in res.output
+    with h5py.File(out, "r") as f:
+        assert len(f["frame_ids"]) == 3 and f.attrs.get("left_out", "[]") in ("[]", b"[]")
+
+
+def test_a_scan_with_too_few_points_is_an_error(drive, tmp_path):
+    d = copy_drive(drive, tmp_path)
+    scan = d / "velodyne_points" / "data" / "0000000000.bin"
+    scan.write_bytes(np.ones((5, 4), "<f4").tobytes())
+    res = run(adi_prep, "kitti", "--drive", d, "--out", tmp_path / "c.h5", "--pose-source", "groundtruth")
+    clean_error(res, scan.name, "only 5 points")
+
+
+# ---- 6: caches without labels cannot train or validate --------------------------------------------------------
+
+
+def test_train_refuses_a_cache_without_labels(drive, tmp_path):
+    from roadseg_cli.roadseg_main import main as roadseg
+    from roadseg_model.data.toy_cache import toy_frames, write_cache
+
+    # a raw-drive cache of a drive without road masks: every label 255
+    d = copy_drive(drive, tmp_path)
+    shutil.rmtree(d / "groundtruth" / "road_mask")
+    raw = tmp_path / "raw.h5"
+    res = run(adi_prep, "kitti", "--drive", d, "--out", raw, "--pose-source", "groundtruth", "--adi", "standard")
+    assert res.exit_code == 0, res.output
+    with h5py.File(raw, "r") as f:
+        assert (f["label"][()] == 255).all()
+    good = write_cache(tmp_path / "good.h5", toy_frames(2, 32, 64, seed=0))
+    for train, val in ((raw, good), (good, raw)):
+        res = run(roadseg, "train", "--train", train, "--val", val, "--config", "paper-rgb-s", "--backbone",
+                  "hrnet_w18_small_v2", "--height", "32", "--width", "64", "--epochs", "1", "--out",
+                  tmp_path / f"run_{train.stem}", "--workers", "0", "--quiet")
+        clean_error(res, str(raw), "no road labels")
+        assert not (tmp_path / f"run_{train.stem}" / "best.pt").exists()
+
+
+# ---- 7 / 15: a labelled road frame without its ground truth or its image is an error, not a silent change --------
+
+
+@pytest.mark.parametrize("remove", ["gt", "image"])
+def test_road_frame_without_ground_truth_or_image(road_sample_root, tmp_path, remove):
+    root = Path(shutil.copytree(road_sample_root, tmp_path / "data_road"))
+    gt = root / "training" / "gt_image_2" / "um_road_000000.png"
+    img = root / "training" / "image_2" / "um_000000.png"
+    (gt if remove == "gt" else img).unlink()
+    args = ("road", "--road-root", root, "--out", tmp_path / "t.h5", "--split", "train", "--allow-missing-scans")
+    res = run(adi_prep, *args)
+    clean_error(res, (gt if remove == "gt" else img).name, "not found", "--skip-bad")
+    res = run(adi_prep, *args, "--skip-bad")
+    # the only train frame of the samples is left out (reported): no cache rather than a silently smaller one
+    assert res.exit_code == 1 and "no frame" in res.output and "Traceback" not in res.output
