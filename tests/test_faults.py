@@ -161,3 +161,36 @@ def test_road_frame_without_ground_truth_or_image(road_sample_root, tmp_path, re
     res = run(adi_prep, *args, "--skip-bad")
     # the only train frame of the samples is left out (reported): no cache rather than a silently smaller one
     assert res.exit_code == 1 and "no frame" in res.output and "Traceback" not in res.output
+
+
+# ---- 4: damaged bytes inside a cache are found by the chunk checksums ----------------------------------------
+
+
+def _frame_chunk_offset(path: Path, name: str, row: int) -> tuple[int, int]:
+    with h5py.File(path, "r") as f:
+        info = f[name].id.get_chunk_info_by_coord((row,) + (0,) * (f[name].ndim - 1))
+        return info.byte_offset, info.size
+
+
+def test_inverted_bytes_in_a_cache_are_an_error_naming_cache_dataset_and_frame(drive, tmp_path):
+    from roadseg_cli.roadseg_main import main as roadseg
+    from roadseg_model.data.cache_dataset import CacheDataset, DataError
+
+    out = tmp_path / "c.h5"
+    assert run(adi_prep, "kitti", "--drive", drive, "--out", out, "--pose-source", "groundtruth").exit_code == 0
+    with h5py.File(out, "r") as f:
+        assert all(f[k].fletcher32 for k in ("rgb", "adi", "adi_valid", "depth", "normals", "label"))
+    res = run(adi_prep, "inspect", out, "--verify")
+    assert res.exit_code == 0 and "every chunk intact" in res.output
+    off, size = _frame_chunk_offset(out, "rgb", 1)
+    data = bytearray(out.read_bytes())
+    for k in range(off + size // 2, off + size // 2 + 64):
+        data[k] ^= 0xFF
+    out.write_bytes(bytes(data))
+    res = run(adi_prep, "inspect", out, "--verify")
+    clean_error(res, "1 of 3 frames damaged", "rows 1", "rgb")
+    ds = CacheDataset([out], size=(32, 64), modality="rgb", adi_norm=None)
+    ds[0]
+    with pytest.raises(DataError, match=r"c\.h5: dataset 'rgb', frame 0000000001"):
+        ds[1]
+    del roadseg

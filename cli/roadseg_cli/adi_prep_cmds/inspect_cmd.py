@@ -109,12 +109,39 @@ def describe_path(path: Path, camera: int = 2) -> tuple[str, int]:
 @click.option("--camera", type=click.IntRange(0, 3), default=2, show_default=True,
               help="Camera whose images and calibration a raw drive summary uses.")
 @click.option("--strict", is_flag=True, help="Exit with status 1 when problems are found.")
-def inspect(path: Path, camera: int, strict: bool) -> None:
+@click.option("--verify", is_flag=True,
+              help="Caches: read every chunk (each frame's Fletcher-32 checksum) and list the damaged frames; "
+                   "exit 1 when any is damaged.")
+def inspect(path: Path, camera: int, strict: bool, verify: bool) -> None:
     """Summarise PATH: a KITTI raw drive (frames per sensor, time span and rates, distance travelled from OXTS,
     calibration, extract drive, ground truth, problems), a raw date folder (its drives), a data_road folder or one
     of its splits (frames per split and category, ground truth / calib / velodyne found, problems) or an HDF5
     cache."""
     text, n_problems = describe_path(path, camera=camera)
     click.echo(text)
+    if verify:
+        _verify(path)
     if strict and n_problems:
         raise SystemExit(1)
+
+
+def _verify(path: Path) -> None:
+    """Check every chunk of a cache; list the damaged frames and exit 1 if there are any."""
+    import sys
+
+    from adi_prep.cache.inspect import verify_cache
+    from adi_prep.cache.reader import cache_length
+
+    if not path.is_file():
+        raise click.ClickException(f"{path}: --verify checks HDF5 caches only")
+    with click.progressbar(length=cache_length(path), label="verifying", file=sys.stderr) as bar:
+        n, bad = verify_cache(path, bar.update)
+    if not bad:
+        click.echo(f"verify: {n} frames, every chunk intact")
+        return
+    frames = sorted({i for _, i, _ in bad})
+    click.echo(f"verify: {len(frames)} of {n} frames damaged: rows " + ", ".join(str(i) for i in frames[:30]))
+    for name, i, err in bad[:50]:
+        click.echo(f"  {name} frame row {i}: {err}")
+    raise click.ClickException(f"{path}: {len(frames)} damaged frame(s); re-create the cache (adi-prep kitti/road "
+                               "--overwrite) or restore it from a copy")

@@ -60,3 +60,26 @@ def describe_cache(path: str | Path) -> str:
             lines.append(f"  problems ({len(problems)}):")
             lines += [f"    {p}" for p in problems[:20]]
         return "\n".join(lines)
+
+
+def verify_cache(path: str | Path, progress=None) -> tuple[int, list[tuple[str, int, str]]]:
+    """Read every chunk of every per-frame dataset (HDF5 checks each chunk's Fletcher-32 checksum on read).
+
+    Returns (frames checked, [(dataset, frame row, error)]) ; ``progress(n)`` is called after each frame.
+    """
+    path = Path(path)
+    bad: list[tuple[str, int, str]] = []
+    with _open(path) as f:
+        n = int(f["written"].shape[0]) if "written" in f else 0
+        names = []
+        f.visititems(lambda name, obj: names.append(name) if hasattr(obj, "chunks") and obj.chunks and
+                     obj.shape and obj.shape[0] == n else None)
+        for i in range(n):
+            for name in names:
+                try:
+                    f[name][i]
+                except OSError as exc:
+                    bad.append((name, i, str(exc).splitlines()[0][:160]))
+            if progress is not None:
+                progress(1)
+    return n, bad

@@ -196,7 +196,9 @@ class CacheWriter:
             s = shape(H, W)
             comp = {"compression": compression} if compression and not (name in RAW_UNDER_LZF and
                                                                          compression == "lzf") else {}
-            f.create_dataset(name, shape=(N, *s), dtype=dtype, chunks=(1, *s), fillvalue=FILL.get(name, 0), **comp)
+            # Fletcher-32 per chunk (= per frame): a damaged frame is a read error, never silently wrong data
+            f.create_dataset(name, shape=(N, *s), dtype=dtype, chunks=(1, *s), fillvalue=FILL.get(name, 0),
+                             fletcher32=True, **comp)
         strs = {"frame_ids": self.frame_ids, "sources": self.sources, "categories": list(categories)}
         for name in STR_DATASETS:
             f.create_dataset(name, data=np.array(strs[name], dtype=object), dtype=h5py.string_dtype())
@@ -318,6 +320,8 @@ def _copy_frames(src: h5py.File, dst: h5py.File, keep: np.ndarray) -> None:
 
     def copy(name: str, ds: h5py.Dataset, group) -> None:
         kw = {"compression": ds.compression} if ds.compression else {}
+        if ds.fletcher32:
+            kw["fletcher32"] = True
         chunks = (1, *ds.shape[1:]) if ds.chunks else None
         out = group.create_dataset(name, shape=(n, *ds.shape[1:]), dtype=ds.dtype, chunks=chunks, **kw)
         for j, i in enumerate(keep):

@@ -268,7 +268,7 @@ class CacheDataset(Dataset):
         out: dict[str, np.ndarray] = {}
         for name in ("label", "depth", "normals", "normals_valid", "rgb"):
             if name in f:
-                out[name] = f[name][r, :H, :W]
+                out[name] = read_rows(f, name, r, H, W, self.paths[ci], self.frame_ids[index])
         return out
 
     def calib(self, index: int) -> dict[str, np.ndarray]:
@@ -297,7 +297,7 @@ class CacheDataset(Dataset):
             return np.ascontiguousarray(a[:, ::-1]) if flip else a
 
         def rd(name: str) -> np.ndarray:
-            return f[name][r, :H, :W]
+            return read_rows(f, name, r, H, W, self.paths[ci], self.frame_ids[index])
 
         if self.use_rgb:
             item["rgb"] = torch.from_numpy(normalise_rgb(fl(resize_rgb(rd("rgb"), size))))
@@ -339,6 +339,16 @@ class CacheDataset(Dataset):
         norm = json.dumps(self.adi_norm.to_dict()) if self.adi_norm else "-"
         return (f"{len(self)} frames from {len(self.paths)} cache(s), size {self.size[0]}x{self.size[1]}, "
                 f"modality {self.modality}, ADI norm {norm}")
+
+
+def read_rows(f: h5py.File, name: str, r: int, H: int, W: int, path: Path, frame_id: str) -> np.ndarray:
+    """One frame of a per-frame dataset; a damaged chunk (checksum or decompression error) or a truncated file is
+    a DataError naming the cache, the dataset and the frame."""
+    try:
+        return f[name][r, :H, :W]
+    except (OSError, KeyError) as exc:
+        raise DataError(f"{path}: dataset '{name}', frame {frame_id} (row {r}) cannot be read: damaged or "
+                        f"truncated cache ({exc}); `adi-prep inspect --verify` lists every damaged frame") from None
 
 
 def cache_has_labels(path: str | Path, sample: int = 3) -> bool:
