@@ -194,3 +194,82 @@ def test_inverted_bytes_in_a_cache_are_an_error_naming_cache_dataset_and_frame(d
     with pytest.raises(DataError, match=r"c\.h5: dataset 'rgb', frame 0000000001"):
         ds[1]
     del roadseg
+
+
+# ---- 1 / 2: one run per output; a dead run's lock is taken over; workers die with their parent ----------------
+
+
+def test_a_second_run_on_the_same_output_is_refused_naming_the_owner(drive, tmp_path):
+    import os
+
+    from adi_prep.cache.writer import CacheWriter
+
+    out = tmp_path / "c.h5"
+    holder = CacheWriter(out, ["a"], ["s"], [""], 8, 8, {"x": 1}, {})
+    try:
+        res = run(adi_prep, "kitti", "--drive", drive, "--out", out, "--pose-source", "groundtruth")
+        clean_error(res, "another run is writing it", f"pid {os.getpid()}")
+        assert holder.partial.exists()  # the first run's partial is untouched
+    finally:
+        holder.close()
+    assert not (tmp_path / "c.h5.lock").exists()
+    res = run(adi_prep, "kitti", "--drive", drive, "--out", out, "--pose-source", "groundtruth")
+    assert res.exit_code == 1 and "an interrupted run" in res.output and "--overwrite" in res.output  # its partial
+
+
+def test_a_stale_lock_of_a_dead_run_is_taken_over_and_reported(drive, tmp_path):
+    out = tmp_path / "c.h5"
+    (tmp_path / "c.h5.lock").write_text('{"pid": 999999, "host": "elsewhere", "started": "2026-01-01 00:00:00"}')
+    res = run(adi_prep, "kitti", "--drive", drive, "--out", out, "--pose-source", "groundtruth")
+    assert res.exit_code == 0, res.output
+    assert "took over the stale lock" in res.output and "pid 999999" in res.output
+    assert out.exists() and not (tmp_path / "c.h5.lock").exists()
+
+
+def test_kill_9_of_the_parent_takes_its_workers_down_and_the_rerun_resumes(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    drive = write_fake_drive(tmp_path / "raw", FakeDriveConfig(n_frames=40, n_azimuth=1500, image_scale=0.5))
+    out = tmp_path / "c.h5"
+    cmd = [sys.executable, "-m", "roadseg_cli.adi_prep_main", "kitti", "--drive", str(drive), "--out", str(out),
+           "--pose-source", "groundtruth", "--workers", "2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    partial = tmp_path / "c.h5.partial"
+    deadline = time.time() + 60
+    written = 0
+    while time.time() < deadline and written < 3:  # wait until some frames are in the partial
+        time.sleep(0.3)
+        if partial.exists():
+            try:
+                with h5py.File(partial, "r", locking=False) as f:
+                    written = int(f["written"][()].sum())
+            except OSError:
+                pass
+    assert written >= 3, "the run did not get going"
+    children = [int(p) for p in subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True,
+                                               text=True).stdout.split()]
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    t0 = time.time()
+    while time.time() - t0 < 20 and any(_alive(c) for c in children):
+        time.sleep(0.2)
+    assert not any(_alive(c) for c in children), "worker processes outlived their parent"
+    res = subprocess.run(cmd[:-2], capture_output=True, text=True, timeout=300)  # sequential rerun
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "took over the stale lock" in res.stdout
+    resumed = int(res.stdout.split(" resumed")[0].rsplit(",", 1)[1])
+    assert resumed >= 3
+    with h5py.File(out, "r") as f:
+        assert f.attrs["complete"] and f["written"][()].all() and len(f["written"]) == 40
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(") ")[1][0] != "Z"
+    except (FileNotFoundError, IndexError):
+        return False

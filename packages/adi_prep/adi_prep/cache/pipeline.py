@@ -43,6 +43,7 @@ from adi_prep.adi.targets import (
     normals_image,
     unknown_label,
 )
+from adi_prep.cache.lock import die_with_parent
 from adi_prep.cache.writer import CacheError, CacheWriter, FrameRecord
 from adi_prep.geometry.projection import merge_projections, project_to_image, velo_to_image_matrix
 from adi_prep.geometry.transforms import previous_scan_indices, relative_velo_transform
@@ -370,7 +371,7 @@ def _loop(todo: list[FrameJob], config: PrepConfig, skip_bad: bool, workers: int
             if bar is not None:
                 bar.update(1)
         return
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    with ProcessPoolExecutor(max_workers=workers, initializer=die_with_parent) as pool:
         queue = list(reversed(todo))
         running = set()
         while queue or running:
@@ -516,6 +517,7 @@ def run_kitti(drive_path: str | Path, out: str | Path, config: PrepConfig, frame
                          compression=compression)
     summary = RunSummary(out=Path(out), total=len(jobs), resumed=writer.resumed, problems=list(problems),
                          up_to_date=writer.up_to_date)
+    summary.notes += writer.notes
     if writer.retrying:
         summary.notes.append(f"{len(writer.retrying)} frame(s) left out by an earlier --skip-bad run are tried again "
                              f"({', '.join(writer.retrying[:5])}{' ...' if len(writer.retrying) > 5 else ''})")
@@ -684,6 +686,7 @@ def run_road(road_root: str | Path, out: str | Path, split: str, config: PrepCon
                          overwrite=overwrite, compression=compression)
     summary = RunSummary(out=Path(out), total=len(frames), resumed=writer.resumed, problems=problems,
                          up_to_date=writer.up_to_date)
+    summary.notes += writer.notes
     if writer.retrying:
         summary.notes.append(f"{len(writer.retrying)} frame(s) left out by an earlier --skip-bad run are tried again "
                              f"({', '.join(writer.retrying[:5])}{' ...' if len(writer.retrying) > 5 else ''})")

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +34,7 @@ import h5py
 import numpy as np
 
 import adi_prep
+from adi_prep.cache.lock import OutputLock, OutputLocked
 
 FRAME_DATASETS = {
     # name: (dtype, per-frame trailing shape given (H, W))
@@ -154,6 +156,24 @@ class CacheWriter:
         self.file: h5py.File | None = None
         if self.n == 0:
             raise CacheError(self.out, "no frames to write")
+        self.lock = OutputLock(self.out)
+        try:
+            self.lock.acquire()
+        except OutputLocked as exc:
+            raise CacheError(self.out, str(exc).split(": ", 1)[1]) from None
+        self.notes: list[str] = []
+        if self.lock.took_over:
+            self.notes.append(f"took over the stale lock of a run that died ({self.lock.took_over})")
+        try:
+            self._open_or_create(overwrite, categories, source_paths, compression)
+        except BaseException:
+            self.lock.release()
+            raise
+        if self.up_to_date:  # nothing will be written
+            self.lock.release()
+
+    def _open_or_create(self, overwrite: bool, categories: list[str], source_paths, compression: str) -> None:
+        """Decide between up to date, retry, resume and a fresh partial (module docstring)."""
         if self.out.exists():
             problem = self._inspect_existing(self.out, complete_expected=True)
             self.retrying = left_out_frames(self.out) if problem is None else []
@@ -168,7 +188,12 @@ class CacheWriter:
                 raise CacheError(self.out, f"exists and was {problem}; pass --overwrite to replace it")
         if self.partial.exists():
             problem = self._inspect_existing(self.partial, complete_expected=False)
-            if overwrite or problem == "unreadable":
+            if problem == "unreadable" and not overwrite:
+                # never delete frames: the unreadable partial is kept under a new name
+                aside = self.partial.with_name(self.partial.name + f".unreadable-{time.strftime('%Y%m%d-%H%M%S')}")
+                os.replace(self.partial, aside)
+                self.notes.append(f"{self.partial}: could not be opened; moved aside to {aside} (not deleted)")
+            elif overwrite:
                 self.partial.unlink()
             elif problem is not None:
                 raise CacheError(self.partial, f"an interrupted run {problem}; pass --overwrite to start over")
@@ -300,10 +325,13 @@ class CacheWriter:
         return self.out
 
     def close(self) -> None:
-        """Close the partial file (keeps it for a later resume)."""
-        if self.file is not None:
-            self.file.close()
-            self.file = None
+        """Close the partial file (keeps it for a later resume) and release the output's lock."""
+        try:
+            if self.file is not None:
+                self.file.close()
+                self.file = None
+        finally:
+            self.lock.release()
 
     def __enter__(self) -> CacheWriter:
         return self
