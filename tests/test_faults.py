@@ -273,3 +273,29 @@ def _alive(pid: int) -> bool:
             return fh.read().split(") ")[1][0] != "Z"
     except (FileNotFoundError, IndexError):
         return False
+
+
+# ---- 5: a full disk (here the process's file-size limit) stops cleanly and the partial resumes ----------------
+
+
+def test_file_size_limit_stops_cleanly_and_the_rerun_resumes_to_the_same_cache(tmp_path):
+    import subprocess
+    import sys
+
+    drive = write_fake_drive(tmp_path / "raw", FakeDriveConfig(n_frames=10, n_azimuth=1200, image_scale=0.5))
+    base = [sys.executable, "-m", "roadseg_cli.adi_prep_main", "kitti", "--drive", str(drive), "--pose-source",
+            "groundtruth"]
+    out = tmp_path / "c.h5"
+    cmd = " ".join(base + ["--out", str(out)])
+    res = subprocess.run(["bash", "-c", f"ulimit -f 6000; {cmd}"], capture_output=True, text=True, timeout=300)
+    text = res.stdout + res.stderr
+    assert res.returncode == 1, text  # not 139 (segfault), not a traceback storm
+    assert "Traceback" not in text and "file size limit" in text and "frames kept" in text
+    res = subprocess.run(base + ["--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0 and " resumed" in res.stdout, res.stdout + res.stderr
+    clean = tmp_path / "clean.h5"
+    assert subprocess.run(base + ["--out", str(clean)], capture_output=True, timeout=300).returncode == 0
+    with h5py.File(out, "r") as a, h5py.File(clean, "r") as b:
+        for name in ("rgb", "adi", "adi_valid", "depth", "normals", "normals_valid", "label", "poses",
+                     "timestamps_ns"):
+            assert np.array_equal(a[name][()], b[name][()]), name

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -199,6 +200,7 @@ class CacheWriter:
                 raise CacheError(self.partial, f"an interrupted run {problem}; pass --overwrite to start over")
             else:
                 self.file = h5py.File(self.partial, "r+")
+                self._verify_written()
                 self.resumed = int(np.count_nonzero(self.file["written"][()]))
                 return
         self._create(categories, source_paths, compression)
@@ -252,9 +254,53 @@ class CacheWriter:
         written = self.file["written"][()]
         return [i for i in range(self.n) if not written[i]]
 
+    def _verify_written(self) -> None:
+        """Resume: read every written frame back (chunk checksums); a damaged one is marked not written."""
+        f = self.file
+        written = f["written"][()]
+        bad = []
+        for i in np.flatnonzero(written):
+            try:
+                for name in FRAME_DATASETS:
+                    f[name][int(i)]
+            except OSError:
+                bad.append(int(i))
+        if bad:
+            for i in bad:
+                f["written"][i] = False
+            f.flush()
+            self.notes.append(f"{self.partial}: {len(bad)} written frame(s) failed their checksum and are written "
+                              f"again ({', '.join(self.frame_ids[i] for i in bad[:5])})")
+
+    def frame_bytes(self) -> int:
+        """Uncompressed bytes of one frame's arrays (the room a write may need before compression)."""
+        H, W = self.height, self.width
+        return sum(int(np.prod(shape(H, W))) * np.dtype(dtype).itemsize for dtype, shape in FRAME_DATASETS.values())
+
+    def check_room(self, need: int) -> None:
+        """CacheError before a write that the disk or the process's file-size limit could not take.
+
+        HDF5 does not recover from a failed write (the file and even the process may be lost), so the room is
+        checked first: free space on the file system and RLIMIT_FSIZE minus the partial's current size.
+        """
+        import resource
+
+        target = self.partial
+        free = shutil.disk_usage(target.parent).free
+        soft = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+        size = target.stat().st_size if target.exists() else 0
+        room = free if soft == resource.RLIM_INFINITY else min(free, soft - size)
+        if room < need:
+            kept = int(np.count_nonzero(self.file["written"][()])) if self.file is not None else 0
+            why = "disk full" if room == free else "file size limit (ulimit -f) reached"
+            raise CacheError(target, f"{why} while writing it: {kept} frames kept ({room / 1e6:.1f} MB left, a "
+                                     f"frame may need {need / 1e6:.1f} MB); make room and rerun the same command "
+                                     "to resume")
+
     def write(self, i: int, rec: FrameRecord) -> None:
         """Write frame ``i`` (arrays, metadata, then its ``written`` flag) and flush."""
         f = self.file
+        self.check_room(self.frame_bytes() + 1_000_000)
         h, w = rec.rgb.shape[:2]
         if h > self.height or w > self.width:
             raise CacheError(self.partial, f"frame {self.frame_ids[i]} is {h}x{w}, larger than the cache's "
@@ -312,6 +358,7 @@ class CacheWriter:
             os.replace(self.partial, self.out)
             return self.out
         keep = np.flatnonzero(written)
+        self.check_room(self.partial.stat().st_size)  # the compacted copy is about as large
         tmp = self.out.with_name(self.out.name + ".compact")
         with h5py.File(tmp, "w") as g:
             _copy_frames(f, g, keep)
