@@ -299,3 +299,73 @@ def test_file_size_limit_stops_cleanly_and_the_rerun_resumes_to_the_same_cache(t
         for name in ("rgb", "adi", "adi_valid", "depth", "normals", "normals_valid", "label", "poses",
                      "timestamps_ns"):
             assert np.array_equal(a[name][()], b[name][()]), name
+
+
+# ---- 11: unwritable outputs are refused before any work, naming the path ------------------------------------
+
+
+def test_outputs_blocked_by_a_file_are_refused_up_front(drive, tmp_path):
+    from roadseg_cli.roadseg_main import main as roadseg
+
+    blocker = tmp_path / "blocker"
+    blocker.write_text("a file where a folder should be")
+    under = blocker / "x"
+    cases = [
+        (adi_prep, ["kitti", "--drive", drive, "--out", under / "c.h5"]),
+        (adi_prep, ["road", "--road-root", tmp_path, "--split", "train", "--out", under / "c.h5"]),
+        (adi_prep, ["export-png", tmp_path / "none.h5", "--out", under]),
+        (adi_prep, ["poses-fleet", tmp_path, "--out", under]),
+        (roadseg, ["train", "--train", blocker, "--val", blocker, "--config", "paper-rgb-s", "--out", under]),
+        (roadseg, ["predict", "--ckpt", blocker, "--data", blocker, "--out", under]),
+        (roadseg, ["eval", "--ckpt", blocker, "--data", blocker, "--json", under / "m.json"]),
+        (roadseg, ["export", "--ckpt", blocker, "--out", under / "m.pt"]),
+    ]
+    for main, args in cases:
+        res = run(main, *args)
+        assert res.exit_code == 1, (args, res.output)
+        assert "Traceback" not in res.output and str(blocker) in res.output, (args, res.output)
+        assert "is a file" in res.output or "cannot" in res.output, (args, res.output)
+
+
+# ---- 10: a truncated cache or damaged metadata is a clear error in train / eval / predict --------------------
+
+
+@pytest.fixture(scope="module")
+def lidar_checkpoint(tmp_path_factory):
+    import torch
+    from roadseg_model.data import AdiNorm
+    from roadseg_model.model import build_model, get_config
+    from roadseg_model.training.checkpoint import model_checkpoint, save_atomic
+
+    cfg = get_config("paper-fusion-s", backbone="hrnet_w18_small_v2")
+    conf = {"model": cfg.to_dict(), "train": {"height": 32, "width": 64},
+            "adi_norm": AdiNorm((0.1,) * 3, (0.2,) * 3).to_dict()}
+    torch.manual_seed(0)
+    return save_atomic(model_checkpoint(build_model(cfg), conf), tmp_path_factory.mktemp("ck") / "m.pt")
+
+
+@pytest.mark.parametrize("damage", ["truncated", "no_frame_ids", "no_written", "garbled_params"])
+def test_damaged_caches_are_clear_errors(drive, tmp_path, lidar_checkpoint, damage):
+    from roadseg_cli.roadseg_main import main as roadseg
+
+    cache = tmp_path / "c.h5"
+    assert run(adi_prep, "kitti", "--drive", drive, "--out", cache, "--pose-source", "groundtruth").exit_code == 0
+    if damage == "truncated":
+        data = cache.read_bytes()
+        cache.write_bytes(data[: len(data) // 2])
+    else:
+        with h5py.File(cache, "r+") as f:
+            if damage == "garbled_params":
+                f.attrs["params"] = "{not json"
+            else:
+                del f[damage[3:]]
+    commands = (["eval", "--ckpt", lidar_checkpoint, "--data", cache],
+                ["predict", "--ckpt", lidar_checkpoint, "--data", cache, "--out", tmp_path / "p"],
+                ["train", "--train", cache, "--val", cache, "--config", "paper-fusion-s", "--backbone",
+                 "hrnet_w18_small_v2", "--height", "32", "--width", "64", "--epochs", "1", "--workers", "0",
+                 "--quiet", "--out", tmp_path / "run"])
+    # garbled params matter where the preprocessing is compared: training records the caches' contract
+    for args in (commands[2:] if damage == "garbled_params" else commands):
+        res = run(roadseg, *args)
+        assert res.exit_code == 1, (damage, args[0], res.output, res.exception)
+        assert "Traceback" not in res.output and str(cache) in res.output, (damage, args[0], res.output)

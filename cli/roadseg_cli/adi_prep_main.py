@@ -7,6 +7,7 @@ from roadseg_cli.adi_prep_cmds import (
     export_png_cmd,
     inspect_cmd,
     kitti_cmd,
+    match_road_cmd,
     poses_cmd,
     poses_fleet_cmd,
     road_cmd,
@@ -28,6 +29,7 @@ main.add_command(kitti_cmd.kitti)
 main.add_command(road_cmd.road)
 main.add_command(cityscapes_cmd.cityscapes)
 main.add_command(export_png_cmd.export_png)
+main.add_command(match_road_cmd.match_road)
 
 if __name__ == "__main__":
     main()

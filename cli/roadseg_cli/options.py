@@ -35,3 +35,37 @@ class FiniteFloat(click.ParamType):
 
 POSITIVE = FiniteFloat(0.0, min_open=True)
 NON_NEGATIVE = FiniteFloat(0.0)
+
+
+def _first_existing(path):
+    """The path itself or its nearest existing ancestor."""
+    from pathlib import Path
+
+    p = Path(path).absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def check_output(path, kind: str = "file", option: str = "--out") -> None:
+    """Before any work: ClickException when ``path`` (an output file or folder) cannot be written.
+
+    Refused: a folder where a file should be (or a file where a folder should be), a file in the way of the
+    folders above it, and a first existing folder that this process may not write into.
+    """
+    import os
+    from pathlib import Path
+
+    p = Path(path)
+    if p.exists():
+        if kind == "file" and p.is_dir():
+            raise click.ClickException(f"{p}: is a folder; {option} needs a file name")
+        if kind == "dir" and not p.is_dir():
+            raise click.ClickException(f"{p}: is a file; {option} needs a folder")
+        target = p if kind == "dir" else p.parent
+    else:
+        target = _first_existing(p.parent if kind == "file" else p)
+        if not target.is_dir():
+            raise click.ClickException(f"{p}: cannot be created: {target} is a file, not a folder")
+    if not os.access(target, os.W_OK | os.X_OK):
+        raise click.ClickException(f"{p}: cannot be written: {target} is read-only for this user")

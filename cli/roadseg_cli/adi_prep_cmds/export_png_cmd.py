@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from roadseg_cli.options import POSITIVE
+from roadseg_cli.options import POSITIVE, check_output
 
 
 @click.command("export-png")
@@ -26,6 +26,7 @@ def export_png(cache: Path, out: Path, frames: str | None, max_depth: float) -> 
     from adi_prep.cache.reader import cache_length
     from adi_prep.cache.writer import CacheError
 
+    check_output(out, "dir")
     try:
         n = cache_length(cache)
         positions = list(parse_frames(frames, n))

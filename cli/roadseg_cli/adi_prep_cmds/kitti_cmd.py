@@ -11,7 +11,7 @@ from adi_prep.adi.formula import AdiParams
 from adi_prep.adi.multi import ADI_MODES
 from adi_prep.cache.pipeline import POSE_SOURCES, PrepConfig
 
-from roadseg_cli.options import NON_NEGATIVE, POSITIVE
+from roadseg_cli.options import NON_NEGATIVE, POSITIVE, check_output
 
 
 def adi_options(f: Callable) -> Callable:
@@ -110,6 +110,7 @@ def kitti(drive: Path, out: Path, frames: str | None, adi_mode: str, pose_source
     """
     from adi_prep.cache.pipeline import run_kitti
 
+    check_output(out)
     config = make_config(adi_mode, pose_source, window, max_3d_dist, max_3d_dist_rel, adi_scale, timestamp_fallback)
     run_and_report(run_kitti, out, drive_path=drive, config=config, frames=frames, shard=shard, workers=workers,
                    skip_bad=skip_bad, overwrite=overwrite, progress=progress_factory("frames"),

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import click
 
+from roadseg_cli.options import check_output
+
 
 def _write_atomic(path: Path, write) -> None:
     """Write through a temporary file in the same folder and rename it (an interrupted run leaves no half file)."""
@@ -60,6 +62,11 @@ def poses(drive_dir: Path, out: Path, source: str, loop: str, rate: str, filter_
         raise click.ClickException(f"{drive_dir}: not a raw drive (no oxts/ folder)")
     if not out.parent.is_dir():
         raise click.ClickException(f"{out.parent}: output folder does not exist")
+    check_output(out)
+    if cov_path is not None:
+        check_output(cov_path, option="--cov")
+    if report_dir is not None:
+        check_output(report_dir, "dir", "--report")
     cfg = NavConfig(loop=loop, use_velocity=velocity, filter_states=filter_states)
     try:
         drive = RawDrive(drive_dir)

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import click
 
+from roadseg_cli.options import check_output
+
 
 @click.command("poses-fleet")
 @click.argument("root", type=click.Path(exists=True, file_okay=False, path_type=Path))
@@ -22,6 +24,7 @@ def poses_fleet(root: Path, out: Path, filter_states: str, fit: bool) -> None:
     from adi_prep.navigation.fleet import find_drives, run_fleet, write_fleet_report
     from adi_prep.navigation.ins_gnss import NavConfig
 
+    check_output(out, "dir")
     drives = find_drives(root)
     if not drives:
         raise click.ClickException(f"{root}: no drive folders with oxts/data under it")

@@ -8,6 +8,7 @@ import click
 from adi_prep.cache.pipeline import ROAD_SPLITS
 
 from roadseg_cli.adi_prep_cmds.kitti_cmd import adi_options, make_config, progress_factory, run_and_report
+from roadseg_cli.options import check_output
 
 
 @click.command("road")
@@ -41,6 +42,7 @@ def road(road_root: Path, out: Path, split: str, raw_root: Path | None, mapping:
 
     if (raw_root is None) != (mapping is None):
         raise click.UsageError("--raw-root and --mapping go together")
+    check_output(out)
     config = make_config(adi_mode, pose_source, window, max_3d_dist, max_3d_dist_rel, adi_scale, timestamp_fallback)
     run_and_report(run_road, out, road_root=road_root, split=split, config=config, raw_root=raw_root,
                    mapping=mapping, shard=shard, workers=workers, skip_bad=skip_bad, overwrite=overwrite,

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import click
 
+from roadseg_cli.options import check_output
+
 ROAD_KEYS = ("MaxF", "AP", "PRE", "REC", "FPR", "FNR")
 
 
@@ -66,6 +68,8 @@ def eval_(ckpt, caches, bev, json_path, batch_size, device) -> None:
     of each category (um, umm, uu) and overall; the JSON also holds depth SILog and normal angular errors
     when the model predicts them and the cache has targets.
     """
+    if json_path:
+        check_output(json_path, option="--json")  # before computing every metric
     import torch
     from roadseg_model.data.cache_dataset import DataError
     from roadseg_model.inference import dataset_for, evaluate_dataset, load_model

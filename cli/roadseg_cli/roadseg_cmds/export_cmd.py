@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import click
 
+from roadseg_cli.options import check_output
+
 
 @click.command("export")
 @click.option("--ckpt", required=True, type=click.Path(dir_okay=False), help="Checkpoint (best.pt / last.pt).")
@@ -18,6 +20,7 @@ def export(ckpt, fmt, out, height, width) -> None:
     Inputs: the model's modalities in the order (rgb, lidar), (1, 3, H, W) normalised like the training data.
     Fails if the exported model's outputs differ from the original's by more than 1e-4.
     """
+    check_output(out)
     from roadseg_model.export import ExportError, export_model
     from roadseg_model.inference import load_model
     from roadseg_model.training.checkpoint import CheckpointError

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import click
 
+from roadseg_cli.options import check_output
+
 
 def _run(args: list[str], log) -> None:
     """Run one step (python -m <module> ...), echoing it; a failing step stops the recipe with its exit code."""
@@ -81,6 +83,7 @@ def paper(kitti: Path, raw: Path | None, out: Path, mapping: Path | None, config
     if not (road_root / "training").is_dir():
         raise click.ClickException(f"{road_root}: no training/ folder (unpack data_road.zip into --kitti)")
     raw = raw or (kitti / "raw" if (kitti / "raw").is_dir() else kitti)
+    check_output(out, "dir")
     out.mkdir(parents=True, exist_ok=True)
     log = click.echo
     vel = kitti / "data_road_velodyne"

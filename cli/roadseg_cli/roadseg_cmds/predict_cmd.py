@@ -27,6 +27,8 @@ from pathlib import Path
 import click
 import numpy as np
 
+from roadseg_cli.options import check_output
+
 
 def output_name(frame_id: str, category: str) -> str:
     """Benchmark file name of a frame: ``um_000012`` -> ``um_road_000012.png``; no category -> ``road_<id>.png``."""
@@ -147,6 +149,7 @@ def predict(ckpt, caches, drive, out, bev, batch_size, pose_source, adi_mode, al
     from roadseg_model.inference import load_model
     from roadseg_model.training.checkpoint import CheckpointError
 
+    check_output(out, "dir")
     if bool(caches) == bool(drive):
         raise click.ClickException("give either --data CACHE (one or more) or --drive DIR")
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from roadseg_cli.options import NON_NEGATIVE, POSITIVE
+from roadseg_cli.options import NON_NEGATIVE, POSITIVE, check_output
 
 
 @click.command("train")
@@ -62,6 +62,7 @@ def train(train_caches, val_caches, config_name, run_dir, epochs, batch_size, lr
     for p in (*train_caches, *val_caches):
         if not Path(p).is_file():
             raise click.ClickException(f"{p}: cache file not found")
+    check_output(run_dir, "dir")
     try:
         if resume:
             model_cfg = get_config(config_name or "paper-rgb-s")  # replaced by the checkpoint's configuration

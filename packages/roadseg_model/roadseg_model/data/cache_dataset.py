@@ -70,11 +70,21 @@ def _check_cache(path: Path, f: h5py.File, need: Sequence[str], allow_incomplete
     for name in need:
         if f[name].shape[0] != n:
             raise DataError(f"{path}: dataset '{name}' has {f[name].shape[0]} frames, frame_ids has {n}")
-    written = np.asarray(f["written"][:], bool) if "written" in f else np.ones(n, bool)
+    if "written" not in f:
+        raise DataError(f"{path}: dataset 'written' is missing: not a cache adi-prep finished writing, or damaged")
+    written = np.asarray(f["written"][:], bool)
     if not written.all() and not allow_incomplete:
         raise DataError(f"{path}: cache is incomplete ({int(written.sum())} of {n} frames written); "
                         "finish it with adi-prep (it resumes) or allow incomplete caches")
     return np.nonzero(written)[0]
+
+
+def _open_cache(path: str | Path) -> h5py.File:
+    """h5py.File(path, 'r'), a truncated or non-HDF5 file being a DataError that names it."""
+    try:
+        return h5py.File(path, "r")
+    except OSError as exc:
+        raise DataError(f"{path}: not a readable HDF5 cache (truncated or damaged?): {exc}") from None
 
 
 def compute_adi_norm(paths: Sequence[str | Path], max_frames: int = 64) -> AdiNorm:
@@ -84,7 +94,7 @@ def compute_adi_norm(paths: Sequence[str | Path], max_frames: int = 64) -> AdiNo
     n = np.zeros(3)
     frames = []
     for p in paths:
-        with h5py.File(p, "r") as f:
+        with _open_cache(p) as f:
             if "adi" not in f or "adi_valid" not in f:
                 raise DataError(f"{p}: dataset 'adi' or 'adi_valid' is missing")
             frames += [(p, i) for i in range(f["adi"].shape[0])]
@@ -95,10 +105,13 @@ def compute_adi_norm(paths: Sequence[str | Path], max_frames: int = 64) -> AdiNo
     for k in pick:
         by_file.setdefault(frames[k][0], []).append(frames[k][1])
     for p, idx in by_file.items():
-        with h5py.File(p, "r") as f:
+        with _open_cache(p) as f:
             for i in idx:
-                adi = f["adi"][i].astype(np.float64)
-                val = f["adi_valid"][i].astype(bool)
+                try:
+                    adi = f["adi"][i].astype(np.float64)
+                    val = f["adi_valid"][i].astype(bool)
+                except OSError as exc:
+                    raise DataError(f"{p}: frame row {i} of 'adi' cannot be read: damaged cache ({exc})") from None
                 for c in range(3):
                     v = adi[..., c][val[..., c]]
                     s1[c] += v.sum()
