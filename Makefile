@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 OUT ?= runs/demo
 PYTEST_ARGS ?=
 
-.PHONY: install test test-slow demo bench bench-quick lint format clean paper
+.PHONY: install test test-slow demo bench bench-quick lint format clean paper faults
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -20,6 +20,10 @@ install: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow" $(PYTEST_ARGS)
+
+# the fault matrix (tests/test_faults.py): case | outcome | verdict
+faults: $(STAMP)
+	$(BIN)/python -m pytest -q tests/test_faults.py $(PYTEST_ARGS)
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow $(PYTEST_ARGS)

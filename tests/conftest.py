@@ -40,3 +40,30 @@ def raw_sample_drive(kitti_samples: Path) -> Path:
 def road_sample_root(kitti_samples: Path) -> Path:
     """The real data_road sample folder (training/ and testing/)."""
     return kitti_samples / "data_road"
+
+
+_FAULT_ROWS: list[tuple[str, str]] = []
+
+
+def pytest_runtest_logreport(report):
+    """Collect the outcome of every fault-matrix case (tests/test_faults.py) for `make faults`' table."""
+    if report.when == "call" and "test_faults.py" in report.nodeid:
+        _FAULT_ROWS.append((report.nodeid.split("::", 1)[1], report.outcome))
+    elif report.when == "setup" and report.outcome != "passed" and "test_faults.py" in report.nodeid:
+        _FAULT_ROWS.append((report.nodeid.split("::", 1)[1], report.outcome))
+
+
+def pytest_terminal_summary(terminalreporter):
+    """`make faults`: case | outcome | verdict, then the counts."""
+    if not _FAULT_ROWS:
+        return
+    if not any("test_faults" in str(a) for a in terminalreporter.config.args):
+        return
+    w = max(len(c) for c, _ in _FAULT_ROWS)
+    terminalreporter.write_line("")
+    terminalreporter.write_line(f"{'case':{w}s} | outcome | verdict")
+    for case, outcome in _FAULT_ROWS:
+        verdict = "holds" if outcome == "passed" else "FAILS"
+        terminalreporter.write_line(f"{case:{w}s} | {outcome:7s} | {verdict}")
+    ok = sum(o == "passed" for _, o in _FAULT_ROWS)
+    terminalreporter.write_line(f"fault matrix: {ok} of {len(_FAULT_ROWS)} cases hold")
