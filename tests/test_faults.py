@@ -369,3 +369,20 @@ def test_damaged_caches_are_clear_errors(drive, tmp_path, lidar_checkpoint, dama
         res = run(roadseg, *args)
         assert res.exit_code == 1, (damage, args[0], res.output, res.exception)
         assert "Traceback" not in res.output and str(cache) in res.output, (damage, args[0], res.output)
+
+
+def test_a_second_training_run_in_the_same_folder_is_refused(tmp_path):
+    import os
+
+    from adi_prep.cache.lock import OutputLock
+    from roadseg_cli.roadseg_main import main as roadseg
+    from roadseg_model.data.toy_cache import toy_frames, write_cache
+
+    good = write_cache(tmp_path / "good.h5", toy_frames(2, 32, 64, seed=0))
+    run_dir = tmp_path / "run"
+    with OutputLock(run_dir / "run"):
+        res = run(roadseg, "train", "--train", good, "--val", good, "--config", "paper-rgb-s", "--backbone",
+                  "hrnet_w18_small_v2", "--height", "32", "--width", "64", "--epochs", "1", "--workers", "0",
+                  "--quiet", "--out", run_dir)
+        clean_error(res, "another run is writing it", f"pid {os.getpid()}")
+    assert not (run_dir / "last.pt").exists()

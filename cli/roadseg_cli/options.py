@@ -69,3 +69,22 @@ def check_output(path, kind: str = "file", option: str = "--out") -> None:
             raise click.ClickException(f"{p}: cannot be created: {target} is a file, not a folder")
     if not os.access(target, os.W_OK | os.X_OK):
         raise click.ClickException(f"{p}: cannot be written: {target} is read-only for this user")
+
+
+def run_lock(out):
+    """The output lock of a run (adi_prep.cache.lock; the rank-0 process of a torchrun job takes it), or a
+    ClickException naming the live run that holds it. Call .release() when done."""
+    import os
+
+    from adi_prep.cache.lock import OutputLock, OutputLocked
+
+    lock = OutputLock(out)
+    if int(os.environ.get("RANK", "0")) != 0:
+        return lock  # released trivially: never acquired
+    try:
+        lock.acquire()
+    except OutputLocked as exc:
+        raise click.ClickException(str(exc)) from None
+    if lock.took_over:
+        click.echo(f"took over the stale lock of a run that died ({lock.took_over})", err=True)
+    return lock

@@ -69,8 +69,10 @@ def match_road(road_root: Path, velodyne_root: Path | None, raw_root: Path, out:
         raise click.ClickException(str(exc)) from None
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
-    for line in report.problems:
+    for line in report.problems[:20]:
         click.echo(f"warning: {line}", err=True)
+    if len(report.problems) > 20:
+        click.echo(f"warning: ... and {len(report.problems) - 20} more problem(s)", err=True)
     if report.cache_note:
         click.echo(f"note: {report.cache_note}", err=True)
     for line in report.shared_sources():

@@ -27,7 +27,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from roadseg_cli.options import check_output
+from roadseg_cli.options import check_output, run_lock
 
 
 def output_name(frame_id: str, category: str) -> str:
@@ -158,6 +158,7 @@ def predict(ckpt, caches, drive, out, bev, batch_size, pose_source, adi_mode, al
     except CheckpointError as exc:
         raise click.ClickException(str(exc)) from exc
     writer = _Writer(Path(out), bev)
+    lock = run_lock(Path(out) / "predict")
     try:
         if caches:
             for p in caches:
@@ -170,6 +171,8 @@ def predict(ckpt, caches, drive, out, bev, batch_size, pose_source, adi_mode, al
             extra, what = f"; pose estimation for the drive {pose_s:.2f} s", "preprocessing (read, project, ADI)"
     except DataError as exc:
         raise click.ClickException(str(exc)) from exc
+    finally:
+        lock.release()
     click.echo(f"{writer.count} frames written to {out}")
     if prep_s:
         click.echo(f"time per frame (median): {what} {statistics.median(prep_s) * 1000:.1f} ms, "

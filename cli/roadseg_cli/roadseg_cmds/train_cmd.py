@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from roadseg_cli.options import NON_NEGATIVE, POSITIVE, check_output
+from roadseg_cli.options import NON_NEGATIVE, POSITIVE, check_output, run_lock
 
 
 @click.command("train")
@@ -76,6 +76,7 @@ def train(train_caches, val_caches, config_name, run_dir, epochs, batch_size, lr
                            precise_bn_batches=precise_bn_batches)
     except ValueError as exc:
         raise click.ClickException(str(exc)) from exc
+    lock = run_lock(Path(run_dir) / "run")
     try:
         result = run_train(model_cfg, tcfg, list(train_caches), list(val_caches), run_dir, resume=resume,
                            pretrained=pretrained, progress=not quiet, device=device)
@@ -85,6 +86,7 @@ def train(train_caches, val_caches, config_name, run_dir, epochs, batch_size, lr
         msg = str(exc) or "interrupted during a step; last.pt holds the last saved point"
         raise click.ClickException(f"{msg} (roadseg train --train ... --val ... --out {run_dir} --resume)") from exc
     finally:
+        lock.release()
         import torch.distributed as dist
 
         if dist.is_available() and dist.is_initialized():
