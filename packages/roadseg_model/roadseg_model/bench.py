@@ -120,14 +120,14 @@ def _bench_one(cfg: ModelConfig, dev: torch.device, height: int, width: int, war
                 torch.set_num_threads(default_threads)
             detail["fp32"] = per_thread
             if channels_last_cpu:
-                model_cl = model.to(memory_format=torch.channels_last)
+                model_cl = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
                 x_cl = x.contiguous(memory_format=torch.channels_last)
                 rgb_cl, lidar_cl = (x_cl if cfg.uses_rgb else None), (x_cl if cfg.uses_lidar else None)
                 detail["fp32_channels_last"] = _stats(_time(lambda: model_cl(rgb_cl, lidar_cl), warmup, runs, sync))
                 detail["fp32_channels_last"]["threads"] = default_threads
         else:
             detail["fp32"] = _stats(_time(forward, warmup, runs, sync))
-            model_cl = model.to(memory_format=torch.channels_last)
+            model_cl = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
             x_cl = x.contiguous(memory_format=torch.channels_last)
             rgb_cl, lidar_cl = (x_cl if cfg.uses_rgb else None), (x_cl if cfg.uses_lidar else None)
 

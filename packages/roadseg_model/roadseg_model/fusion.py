@@ -11,6 +11,7 @@ from __future__ import annotations
 from torch import Tensor, nn
 
 from roadseg_model.backbone import build_hrnet
+from roadseg_model.backbone.hrnet import HRNet
 
 INPUTS = ("rgb", "lidar", "rgb+lidar")
 
@@ -37,7 +38,9 @@ class FusedBackbone(nn.Module):
         else:
             names = (inputs,)
         self.backbones = nn.ModuleDict({n: build_hrnet(backbone) for n in names})
-        self.out_channels: tuple[int, int, int, int] = next(iter(self.backbones.values())).out_channels
+        first = next(iter(self.backbones.values()))
+        assert isinstance(first, HRNet)
+        self.out_channels: tuple[int, int, int, int] = first.out_channels
 
     def backbone_for(self, modality: str) -> nn.Module:
         """The backbone that encodes ``modality`` ('rgb' or 'lidar')."""
@@ -57,6 +60,7 @@ class FusedBackbone(nn.Module):
             return self.backbone_for("rgb")(rgb)
         if self.inputs == "lidar":
             return self.backbone_for("lidar")(lidar)
+        assert rgb is not None and lidar is not None
         if rgb.shape != lidar.shape:
             raise ValueError(f"rgb {tuple(rgb.shape)} and lidar {tuple(lidar.shape)} inputs must have the same shape")
         return fuse_features(self.backbone_for("rgb")(rgb), self.backbone_for("lidar")(lidar), self.alpha)

@@ -104,6 +104,8 @@ def compute_loss(out: dict[str, Any], targets: dict[str, Tensor], cfg: ModelConf
             terms[f"{a}_init{s}"] = loss
         init = torch.stack(per_scale).sum()
         terms[f"{a}_init"] = init
-        total = total + w[a] * init
+        total = w[a] * init if total is None else total + w[a] * init
+    if total is None:
+        raise ValueError("a model configuration without tasks has no loss")
     terms["total"] = total
     return total, {k: v.detach() for k, v in terms.items()}

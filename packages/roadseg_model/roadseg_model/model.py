@@ -206,6 +206,7 @@ class RoadSegNet(nn.Module):
         else:
             lidar = None
         x = rgb if rgb is not None else lidar
+        assert x is not None  # _check_input refused a missing input
         feats = self.encoder(rgb, lidar)
         return self.decoder(feats, out_size=(x.shape[-2], x.shape[-1]))
 

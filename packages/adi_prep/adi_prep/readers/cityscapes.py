@@ -283,8 +283,9 @@ class CityscapesFrame:
                                                              f"the image {self.image_path.name} is {H}x{W}")
         ids = self.label_ids()
         if ids is not None and ids.shape != (H, W):
-            raise CityscapesFormatError(self.label_path, f"labels are {ids.shape[0]}x{ids.shape[1]}, the image "
-                                                         f"{self.image_path.name} is {H}x{W}")
+            raise CityscapesFormatError(self.label_path or self.image_path,
+                                        f"labels are {ids.shape[0]}x{ids.shape[1]}, the image "
+                                        f"{self.image_path.name} is {H}x{W}")
         return {"rgb": rgb, "disparity": disp, "camera": self.camera(), "label_ids": ids}
 
 

@@ -231,8 +231,8 @@ class RoadDataset:
         gt_dir = self.split_dir / "gt_image_2"
         if gt_dir.is_dir():
             for path in sorted(gt_dir.glob("*_road_*.png")):
-                cat, _, idx = path.stem.partition("_road_")
-                if cat in self.categories and f"{cat}_{idx}" not in names:
+                cat, _, stem_idx = path.stem.partition("_road_")
+                if cat in self.categories and f"{cat}_{stem_idx}" not in names:
                     out.append(f"{path}: ground truth without an image")
         return out
 
@@ -271,8 +271,9 @@ RoadMapping = Mapping[tuple[str, str], tuple[str, int]]
 
 def write_road_mapping(path: str | Path, entries: RoadMapping | Iterable[tuple[str, str, str, int]]) -> None:
     """Write a road-to-raw mapping file (a header comment, then one line per frame, sorted)."""
-    items = ([(s, n, r, i) for (s, n), (r, i) in entries.items()] if isinstance(entries, Mapping)
-             else [tuple(e) for e in entries])
+    items: list[tuple[str, str, str, int]] = (
+        [(s, n, r, i) for (s, n), (r, i) in entries.items()] if isinstance(entries, Mapping)
+        else [(str(e[0]), str(e[1]), str(e[2]), int(e[3])) for e in entries])
     lines = ["# road frame -> raw drive: <split> <frame_name> <raw_drive_path_relative_to_raw_root> <frame_index>"]
     seen = set()
     for split, name, rel, index in sorted(items):

@@ -12,6 +12,7 @@ is not built.  The backbone returns the four branch outputs at strides 4, 8, 16,
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 from torch import Tensor, nn
 
@@ -182,6 +183,7 @@ class HighResolutionModule(nn.Module):
             return xs
         out = []
         for row in self.fuse_layers:
+            assert isinstance(row, nn.ModuleList)
             y = row[0](xs[0])
             for j in range(1, self.num_branches):
                 y = y + row[j](xs[j])
@@ -237,8 +239,9 @@ class HRNet(nn.Module):
         x = self.relu(self.bn1(self.conv1(x)))
         x = self.relu(self.bn2(self.conv2(x)))
         xs = [self.layer1(x)]
-        for transition, stage in ((self.transition1, self.stage2), (self.transition2, self.stage3),
-                                  (self.transition3, self.stage4)):
+        pairs = cast("tuple[tuple[nn.ModuleList, nn.Module], ...]", (
+            (self.transition1, self.stage2), (self.transition2, self.stage3), (self.transition3, self.stage4)))
+        for transition, stage in pairs:
             # a new branch is made from the lowest-resolution output of the previous stage (cls_hrnet forward)
             xs = stage([t(xs[i] if i < len(xs) else xs[-1]) for i, t in enumerate(transition)])
         return xs

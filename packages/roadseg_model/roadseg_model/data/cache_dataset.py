@@ -55,7 +55,14 @@ class AdiNorm:
     @staticmethod
     def from_dict(d: dict) -> AdiNorm:
         """Inverse of ``to_dict``."""
-        return AdiNorm(tuple(float(x) for x in d["mean"]), tuple(float(x) for x in d["std"]))
+        m, s = (float(x) for x in d["mean"]), (float(x) for x in d["std"])
+        return AdiNorm(_triple(m), _triple(s))
+
+
+def _triple(values) -> tuple[float, float, float]:
+    """Exactly three floats (per ADI channel)."""
+    a, b, c = values
+    return float(a), float(b), float(c)
 
 
 def _str(x) -> str:
@@ -121,7 +128,7 @@ def compute_adi_norm(paths: Sequence[str | Path], max_frames: int = 64) -> AdiNo
     mean = s1 / n_safe
     std = np.sqrt(np.maximum(s2 / n_safe - mean**2, 0.0))
     std = np.where(std > 1e-6, std, 1.0)
-    return AdiNorm(tuple(float(x) for x in mean), tuple(float(x) for x in std))
+    return AdiNorm(_triple(float(x) for x in mean), _triple(float(x) for x in std))
 
 
 def nearest_indices(src: int, dst: int) -> np.ndarray:
@@ -150,8 +157,8 @@ def resize_rgb(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 def normalise_rgb(rgb: np.ndarray) -> np.ndarray:
     """(H, W, 3) uint8 -> (3, H, W) float32 with ImageNet mean/std."""
-    x = rgb.astype(np.float32) / 255.0
-    x = (x - np.asarray(IMAGENET_MEAN, np.float32)) / np.asarray(IMAGENET_STD, np.float32)
+    x = rgb.astype(np.float32) / np.float32(255.0)
+    x = ((x - np.asarray(IMAGENET_MEAN, np.float32)) / np.asarray(IMAGENET_STD, np.float32)).astype(np.float32)
     return np.ascontiguousarray(x.transpose(2, 0, 1))
 
 
@@ -167,8 +174,12 @@ def frame_inputs(rgb: np.ndarray | None, adi: np.ndarray | None, adi_valid: np.n
     """Network inputs (1, 3, h, w) of one native-size frame, prepared exactly as CacheDataset does ('rgb', 'lidar')."""
     out: dict[str, torch.Tensor] = {}
     if "rgb" in modality:
+        if rgb is None:
+            raise ValueError("an RGB model needs the camera image")
         out["rgb"] = torch.from_numpy(normalise_rgb(resize_rgb(rgb, size)))[None]
     if "lidar" in modality:
+        if adi is None or adi_valid is None:
+            raise ValueError("a LiDAR model needs the ADI and its valid mask")
         if adi_norm is None:
             raise ValueError("a LiDAR model needs the ADI normalisation of its training caches")
         out["lidar"] = torch.from_numpy(normalise_adi(resize_nearest(adi, size), resize_nearest(adi_valid, size),
@@ -317,6 +328,8 @@ class CacheDataset(Dataset):
         if self.use_lidar:
             adi = fl(resize_nearest(rd("adi"), size))
             val = fl(resize_nearest(rd("adi_valid"), size))
+            if self.adi_norm is None:
+                raise DataError("a LiDAR modality needs the ADI normalisation")
             item["lidar"] = torch.from_numpy(normalise_adi(adi, val, self.adi_norm))
         if not self.targets:
             return item

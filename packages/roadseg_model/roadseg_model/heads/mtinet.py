@@ -143,7 +143,9 @@ class Distillation(nn.Module):
         out = {}
         for t in self.tasks:
             y = features[t]
-            for a, block in self.self_attention[t].items():
+            blocks = self.self_attention[t]
+            assert isinstance(blocks, nn.ModuleDict)
+            for a, block in blocks.items():
                 y = y + block(features[a])
             out[t] = y
         return out

@@ -27,7 +27,7 @@ class CheckpointError(RuntimeError):
 def rng_state() -> dict[str, Any]:
     """Python, numpy, torch and CUDA RNG states as lists / tensors (weights_only-loadable)."""
     version, state, gauss = random.getstate()
-    np_state = np.random.get_state()  # noqa: NPY002 - the legacy global RNG is what third-party code uses
+    np_state: tuple = tuple(np.random.get_state())  # noqa: NPY002 - the legacy global RNG third-party code uses
     out: dict[str, Any] = {
         "python": [int(version), [int(x) for x in state], gauss],
         "numpy": {"keys": torch.from_numpy(np.asarray(np_state[1], np.int64)), "pos": int(np_state[2]),

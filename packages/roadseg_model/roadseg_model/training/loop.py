@@ -132,7 +132,7 @@ class _SkippingBatchSampler(Sampler[list[int]]):
 
     def full_length(self) -> int:
         """Batches in a whole epoch."""
-        return math.ceil(len(self.sampler) / self.batch_size)
+        return math.ceil(len(self.sampler) / self.batch_size)  # type: ignore[arg-type]  # a DistributedSampler
 
     def __len__(self) -> int:
         return max(self.full_length() - self.skip, 0)
@@ -315,8 +315,8 @@ def train(model_cfg: ModelConfig, tcfg: TrainConfig, train_paths: Sequence[str |
         report = load_pretrained(model, pretrained, "both")
         say(f"pretrained weights from {pretrained}: {report}")
     model.to(dev)
-    sampler = DistributedSampler(train_ds, num_replicas=info.world_size, rank=info.rank, shuffle=True,
-                                 seed=tcfg.seed, drop_last=False)
+    sampler: DistributedSampler = DistributedSampler(train_ds, num_replicas=info.world_size, rank=info.rank,
+                                                     shuffle=True, seed=tcfg.seed, drop_last=False)
     batch_sampler = _SkippingBatchSampler(sampler, tcfg.batch_size)
     loader = DataLoader(train_ds, batch_sampler=batch_sampler, num_workers=tcfg.workers,
                         pin_memory=dev.startswith("cuda"), worker_init_fn=_worker_init)
@@ -398,7 +398,8 @@ def train(model_cfg: ModelConfig, tcfg: TrainConfig, train_paths: Sequence[str |
                     if bar is not None:
                         bar.update(1, " ".join(f"{k} {sums[k] / n:.3f}" for k in sums))
                     stop = any_rank(stopper.requested, info)
-                    periodic = bool(tcfg.checkpoint_every) and n < steps and global_step % tcfg.checkpoint_every == 0
+                    every = tcfg.checkpoint_every or 0
+                    periodic = every > 0 and n < steps and global_step % every == 0
                     if (stop or periodic) and info.is_main and n < steps:
                         save_atomic(state_dict(epoch, n, sums), last_path)
                     if stop:
