@@ -211,7 +211,7 @@ def test_static_structure_coincides_with_true_poses_more_than_with_oxts(fake_dri
 
 @pytest.mark.slow
 def test_bench_preprocessing_reports_every_stage():
-    from adi_prep.cache.bench import bench_preprocessing
+    from roadseg_cli.benchmarks.preprocessing import bench_preprocessing
 
     r = bench_preprocessing(quick=True)
     assert set(r["stages"]) == {"reading", "registration", "projection", "adi", "targets", "hdf5_write"}

@@ -336,7 +336,7 @@ def test_adi_params_scale_follows_focal_length():
 
 @pytest.mark.slow
 def test_bench_cityscapes_quick_reports_positive_timings():
-    from adi_prep.cache.cityscapes import bench_cityscapes
+    from roadseg_cli.benchmarks.cityscapes import bench_cityscapes
 
     res = bench_cityscapes(True)
     assert res["frame_size"] == [512, 1024]

@@ -1,9 +1,9 @@
-"""roadseg_model.bench: the structure `make bench` reads (figures themselves are measured, not asserted)."""
+"""roadseg_cli.benchmarks.models: the structure `make bench` reads (figures themselves are measured, not asserted)."""
 
 from __future__ import annotations
 
 import torch
-from roadseg_model.bench import bench_models
+from roadseg_cli.benchmarks.models import bench_models
 
 
 def test_bench_models_reports_a_median_per_configuration():

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-from adi_prep.navigation.bench import bench_navigation
+from roadseg_cli.benchmarks.navigation import bench_navigation
 
 
 @pytest.mark.slow

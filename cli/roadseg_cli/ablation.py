@@ -121,8 +121,8 @@ def evaluate_row(ckpt: Path, val_path: Path, groups: dict[str, str]) -> dict[str
 
 
 def forward_seconds(config_names: Sequence[str], cfg: AblationConfig) -> dict[str, float]:
-    """Median CPU forward time per frame at ``runtime_size``, batch 1 (roadseg_model.bench)."""
-    from roadseg_model.bench import bench_models
+    """Median CPU forward time per frame at ``runtime_size``, batch 1 (roadseg_cli.benchmarks.models)."""
+    from roadseg_cli.benchmarks.models import bench_models
 
     h, w = cfg.runtime_size
     res = bench_models(list(config_names), height=h, width=w, quick=True, device="cpu", backbone=cfg.backbone)

@@ -58,13 +58,13 @@ def _section(title: str, fn, *args, **kwargs) -> dict[str, Any]:
 
 def run_benchmarks(quick: bool) -> dict[str, Any]:
     """Run every stage benchmark and assemble the results.json structure."""
-    from adi_prep.cache.bench import bench_preprocessing
-    from adi_prep.navigation.bench import bench_navigation
-    from adi_prep.readers.bench import bench_readers
-    from adi_prep.synth.bench import bench_synth
-    from adi_prep.synth.motion import bench_motion
-    from roadseg_model.bench import bench_models
-    from roadseg_model.training.bench import bench_training
+    from roadseg_cli.benchmarks.models import bench_models
+    from roadseg_cli.benchmarks.motion import bench_motion
+    from roadseg_cli.benchmarks.navigation import bench_navigation
+    from roadseg_cli.benchmarks.preprocessing import bench_preprocessing
+    from roadseg_cli.benchmarks.readers import bench_readers
+    from roadseg_cli.benchmarks.synth import bench_synth
+    from roadseg_cli.benchmarks.training import bench_training
 
     results: dict[str, Any] = {"machine": machine_info(), "quick": quick}
     results["synth"] = _section("synthetic world", bench_synth, quick)

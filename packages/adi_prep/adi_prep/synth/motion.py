@@ -864,28 +864,3 @@ def simulate_motion(layout: RoadLayout, n_scans: int, seed: int,
         true_scan_lla=lla[ne:], true_scan_velocity_ned=truth.v_ned[ne:],
         trajectory=traj, R_world_layout=R_world_layout, p0_layout=p0,
     )
-
-
-# --------------------------------------------------------------------------------------------------------------
-# Benchmark
-# --------------------------------------------------------------------------------------------------------------
-
-
-def bench_motion(quick: bool) -> dict:
-    """Median wall time of simulate_motion for a 10-minute drive (1 minute when quick), and its record rate."""
-    import time
-
-    from adi_prep.synth.layout import LayoutConfig, make_layout
-
-    minutes = 1.0 if quick else 10.0
-    n_scans = int(minutes * 600)
-    layout = make_layout(LayoutConfig(length_m=minutes * 60.0 * 12.0 + 100.0), seed=0)
-    times = []
-    for rep in range(3 if quick else 5):
-        t0 = time.perf_counter()
-        res = simulate_motion(layout, n_scans, seed=rep)
-        times.append(time.perf_counter() - t0)
-    median = float(np.median(times))
-    n_rec = int(res.times_100hz_ns.shape[0])
-    return {"drive_minutes": minutes, "n_scans": n_scans, "n_100hz_records": n_rec,
-            "median_s": median, "min_s": float(np.min(times)), "records_per_s": n_rec / median}

@@ -17,7 +17,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-
 from adi_prep.navigation.filter import ATT, POS, VEL, position_scale
 from adi_prep.navigation.ins_gnss import (
     FilterRun,

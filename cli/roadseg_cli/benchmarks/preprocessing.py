@@ -21,7 +21,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from adi_prep.adi.formula import AdiParams, adi_values, adi_values_reference
 from adi_prep.adi.multi import temporal_adi
 from adi_prep.adi.targets import point_normals, point_normals_reference

@@ -15,7 +15,6 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
-
 from roadseg_model.model import CONFIGS, ModelConfig, build_model, get_config
 from roadseg_model.summary import summarize
 

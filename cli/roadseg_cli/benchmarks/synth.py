@@ -8,7 +8,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from adi_prep.readers.velodyne import read_velodyne_bin
 from adi_prep.synth.drive import DriveConfig, synth_drive
 

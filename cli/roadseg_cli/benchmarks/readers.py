@@ -9,7 +9,6 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-
 from adi_prep.readers.images import read_image, write_image
 from adi_prep.readers.oxts import load_oxts, write_oxts_dir
 from adi_prep.readers.raw import RawDrive

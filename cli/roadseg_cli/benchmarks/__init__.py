@@ -1,0 +1,1 @@
+"""Benchmarks of every stage (`make bench`); they may use the synthetic world, the stages never import them."""

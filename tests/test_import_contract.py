@@ -1,0 +1,81 @@
+"""The pipeline's import contract (docs/architecture.md): a stage imports only the stages before it.
+
+adi_prep: readers -> navigation -> geometry -> adi -> cache; synth (the synthetic world) may use them all, and
+nothing in adi_prep imports synth. roadseg_model never imports adi_prep. The CLI (roadseg_cli) may import
+anything. An AST walk over every module, so the test also fails on an import inside a function.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+ADI_ORDER = ["readers", "navigation", "geometry", "adi", "cache", "synth"]
+#: modules allowed to break the order, with the reason; the list may only shrink
+ALLOWED: dict[str, str] = {}
+
+
+def imported_modules(path: Path) -> list[tuple[int, str]]:
+    """(line, absolute module name) of every import in a file."""
+    tree = ast.parse(path.read_text(), str(path))
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name) for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            out.append((node.lineno, node.module))
+    return out
+
+
+def stage_of(module: str) -> str | None:
+    """'navigation' for adi_prep.navigation.x, None for modules outside adi_prep's stages."""
+    parts = module.split(".")
+    return parts[1] if parts[0] == "adi_prep" and len(parts) > 1 and parts[1] in ADI_ORDER else None
+
+
+def violations(root: Path = ROOT) -> list[str]:
+    """Every import against the contract, as 'file:line: what'."""
+    out = []
+    pkg = root / "packages" / "adi_prep" / "adi_prep"
+    for path in sorted(pkg.rglob("*.py")):
+        rel = path.relative_to(root / "packages" / "adi_prep").as_posix()
+        if rel in ALLOWED:
+            continue
+        here = stage_of(".".join(path.relative_to(pkg.parent).with_suffix("").parts))
+        if here is None:
+            continue
+        for line, mod in imported_modules(path):
+            there = stage_of(mod)
+            if there is None or there == here:
+                continue
+            if ADI_ORDER.index(there) > ADI_ORDER.index(here):
+                out.append(f"{rel}:{line}: stage '{here}' imports the later stage '{there}' ({mod})")
+    for path in sorted((root / "packages" / "roadseg_model").rglob("*.py")):
+        for line, mod in imported_modules(path):
+            if mod.split(".")[0] == "adi_prep":
+                out.append(f"{path.relative_to(root)}:{line}: roadseg_model imports adi_prep ({mod})")
+    return out
+
+
+def test_stages_import_only_earlier_stages():
+    assert violations() == []
+
+
+def test_the_contract_test_catches_a_violation(tmp_path):
+    """Show that it can fail: a readers module importing the cache stage, and roadseg_model importing adi_prep."""
+    fake = tmp_path / "packages" / "adi_prep" / "adi_prep"
+    (fake / "readers").mkdir(parents=True)
+    (fake / "readers" / "bad.py").write_text("def f():\n    from adi_prep.cache.writer import CacheWriter\n")
+    model = tmp_path / "packages" / "roadseg_model" / "roadseg_model"
+    model.mkdir(parents=True)
+    (model / "bad.py").write_text("import adi_prep.readers\n")
+    found = violations(tmp_path)
+    assert len(found) == 2
+    assert "stage 'readers' imports the later stage 'cache'" in found[0] and ":2:" in found[0]
+    assert "roadseg_model imports adi_prep" in found[1]
+
+
+def test_allowed_exceptions_still_exist():
+    gone = [rel for rel in ALLOWED if not (ROOT / "packages" / "adi_prep" / rel).is_file()]
+    assert not gone, f"remove from ALLOWED: {gone}"
