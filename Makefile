@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 OUT ?= runs/demo
 PYTEST_ARGS ?=
 
-.PHONY: install test test-slow demo bench bench-quick lint format clean paper faults
+.PHONY: install test test-slow demo bench bench-quick bench-gpu lint check format clean paper faults
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -44,6 +44,13 @@ bench: $(STAMP)
 
 bench-quick: $(STAMP)
 	BENCH_QUICK=1 $(BIN)/python -m roadseg_cli.bench --out bench/quick
+
+# GPU figures into bench/gpu.json + gpu.md (one script, no download; ~6 min on one H100). DEVICE=cpu proves it
+# on a CPU at a tiny size (what the tests run).
+DEVICE ?=
+GPU_TINY := --backbone hrnet_w18_small_v2 --height 64 --width 128 --runs 1 --batch 2 --drive-frames 3 --drive-size small
+bench-gpu: $(STAMP)
+	$(BIN)/python -m roadseg_cli.bench_gpu --out bench $(if $(filter cpu,$(DEVICE)),--device cpu $(GPU_TINY) --out bench/gpu_cpu_proof,$(if $(DEVICE),--device $(DEVICE),))
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -94,6 +94,9 @@ def run_benchmarks(quick: bool) -> dict[str, Any]:
         results["model_details"]["cuda"] = gpu
     results["models"] = models
     results["training"] = _section("metrics, dataset and training step", bench_training, quick)
+    from roadseg_cli.benchmarks.engines import bench_engines
+
+    results["engines"] = _section("inference engines vs fp32 eager (CPU)", bench_engines, quick)
 
     preprocessing_total = sum(v for k, v in stages.items() if k in PREPROCESSING_STAGES)
     device = "cuda" if torch.cuda.is_available() else "cpu"

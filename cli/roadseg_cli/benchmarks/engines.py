@@ -1,0 +1,59 @@
+"""Inference engines against fp32 eager in one run (make bench): time per frame, ratios, output agreement."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import torch
+from roadseg_model.fast_inference import ENGINES, bf16_supported, compare_outputs, make_engine
+from roadseg_model.model import build_model, get_config
+
+
+def bench_engines(quick: bool, device: str = "cpu", config: str = "paper-fusion-sd-n",
+                  backbone: str | None = None, size: tuple[int, int] | None = None) -> dict[str, Any]:
+    """Median seconds per batch-1 frame of each engine, the ratio to eager, and the agreement of the outputs.
+
+    Full: HRNet-W32 at 384x1280 (the paper's setting); quick: HRNet-W18-Small-v2 at 128x384.
+    """
+    backbone = backbone or ("hrnet_w18_small_v2" if quick else "hrnet_w32")
+    h, w = size or ((128, 384) if quick else (384, 1280))
+    runs = 2 if quick else 5
+    torch.manual_seed(0)
+    model = build_model(get_config(config, backbone=backbone)).to(device).eval()
+    x = torch.randn(1, 3, h, w, device=device)
+    inputs = (x, x.clone())
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    out: dict[str, Any] = {"config": config, "backbone": backbone, "size": [h, w], "device": device,
+                           "engines": {}}
+    names = [n for n in ENGINES if n != "compiled" or device.startswith("cuda")]
+    ref = None
+    for name in names:
+        if name == "bf16" and not bf16_supported(device):
+            out["engines"][name] = {"skipped": "bf16 not supported on this device"}
+            continue
+        try:
+            eng = make_engine(model, name, device)
+            res = eng.run(*inputs)  # warm-up (and compilation)
+            sync()
+            times = []
+            for _ in range(runs):
+                t0 = time.perf_counter()
+                res = eng.run(*inputs)
+                sync()
+                times.append(time.perf_counter() - t0)
+        except (RuntimeError, ValueError) as exc:
+            out["engines"][name] = {"skipped": str(exc).splitlines()[0][:200]}
+            continue
+        times.sort()
+        entry: dict[str, Any] = {"median_s": times[len(times) // 2], "note": eng.note}
+        if ref is None:
+            ref = res
+        else:
+            entry.update(compare_outputs(ref, res))
+        out["engines"][name] = entry
+    base = out["engines"].get("eager", {}).get("median_s")
+    for entry in out["engines"].values():
+        if base and "median_s" in entry:
+            entry["speedup_vs_eager"] = base / entry["median_s"]
+    return out
