@@ -88,6 +88,16 @@ def test_predict_from_a_raw_drive_runs_the_preprocessing(tmp_path):
     assert got == [f"road_{k:010d}.png" for k in range(2)]
     img = cv2.imread(str(out / got[0]), cv2.IMREAD_UNCHANGED)
     assert img.shape == (94, 310)  # native size of the 0.25-scaled image, not the network's 64x224
+    assert "streamed:" in r.output and "frames/s" in r.output
+    # sequential (no worker) gives exactly the streamed path's outputs
+    out0 = tmp_path / "pred0"
+    r = CliRunner().invoke(roadseg, ["predict", "--ckpt", str(ck), "--drive", str(drive), "--out", str(out0),
+                                     "--pose-source", "groundtruth", "--prep-workers", "0"])
+    assert r.exit_code == 0, r.output
+    for name in got:
+        a = cv2.imread(str(out / name), cv2.IMREAD_UNCHANGED)
+        b = cv2.imread(str(out0 / name), cv2.IMREAD_UNCHANGED)
+        assert np.array_equal(a, b), name
     # the side-by-side picture: image, three ADI channels, prediction (with title strips), same width
     panel = cv2.imread(str(out / "panels" / got[0]))
     assert panel.shape[1] == 310 and panel.shape[0] > 5 * 94

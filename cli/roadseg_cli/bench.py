@@ -97,6 +97,9 @@ def run_benchmarks(quick: bool) -> dict[str, Any]:
     from roadseg_cli.benchmarks.engines import bench_engines
 
     results["engines"] = _section("inference engines vs fp32 eager (CPU)", bench_engines, quick)
+    from roadseg_cli.benchmarks.streaming import bench_streamed
+
+    results["streamed"] = _section("predict --drive: sequential vs streamed", bench_streamed, quick)
 
     preprocessing_total = sum(v for k, v in stages.items() if k in PREPROCESSING_STAGES)
     device = "cuda" if torch.cuda.is_available() else "cpu"

@@ -126,12 +126,15 @@ def _check_bev_calib(calib: dict, where: str) -> None:
               help="Poses for the temporal ADI of a raw drive (default: the training caches' pose source).")
 @click.option("--adi", "adi_mode", default=None, type=click.Choice(["temporal", "standard", "plard"]),
               help="ADI of a raw drive (default: the training caches' ADI mode and parameters).")
+@click.option("--prep-workers", type=click.IntRange(0), default=1, show_default=True,
+              help="--drive: worker processes preprocessing frames ahead of the model (streamed); 0 = one after "
+                   "the other in this process.")
 @click.option("--allow-preprocessing-mismatch", is_flag=True,
               help="Use caches or options preprocessed differently from the model's training caches (the "
                    "differing parameters are still printed).")
 @click.option("--device", default=None, type=click.Choice(["cpu", "cuda"]), help="Default: CUDA when available.")
-def predict(ckpt, caches, drive, out, bev, batch_size, pose_source, adi_mode, allow_preprocessing_mismatch,
-            device) -> None:
+def predict(ckpt, caches, drive, out, bev, batch_size, pose_source, adi_mode, prep_workers,
+            allow_preprocessing_mismatch, device) -> None:
     """Write road probability PNGs named as the KITTI benchmark expects, depth PNGs and overlays.
 
     \b
@@ -167,7 +170,8 @@ def predict(ckpt, caches, drive, out, bev, batch_size, pose_source, adi_mode, al
             extra, what = "", "preprocessing (cache read + resize)"
         else:
             prep = drive_prep_config(loaded, pose_source, adi_mode, allow_preprocessing_mismatch)
-            prep_s, model_s, pose_s = _predict_drive(loaded, Path(drive), writer, prep, bev)
+            prep_s, model_s, pose_s = _predict_drive(loaded, Path(drive), writer, prep, bev,
+                                                     prep_workers=prep_workers)
             extra, what = f"; pose estimation for the drive {pose_s:.2f} s", "preprocessing (read, project, ADI)"
     except DataError as exc:
         raise click.ClickException(str(exc)) from exc
@@ -268,13 +272,63 @@ def drive_prep_config(loaded, pose_source: str | None, adi_mode: str | None, all
         raise click.ClickException(f"the checkpoint's preprocessing record cannot be used: {exc}") from None
 
 
-def _predict_drive(loaded, drive_path: Path, writer: _Writer, prep, bev: bool, panels: bool = True):
+def _compute(job, prep):
+    """Worker side of the stream: one frame's preprocessing and the seconds it took."""
+    from adi_prep.cache.pipeline import compute_frame
+
+    t0 = time.perf_counter()
+    rec = compute_frame(job, prep)
+    return rec, time.perf_counter() - t0
+
+
+def _prepared_frames(jobs: list, prep, workers: int):
+    """(job, record, preprocessing seconds) in frame order: computed here (workers 0) or by a pool of worker
+    processes that run ahead of the model through a bounded queue (2 x workers frames in flight)."""
+    from adi_prep.readers import KittiFormatError
+
+    if workers <= 0:
+        for job in jobs:
+            try:
+                rec, t = _compute(job, prep)
+            except (KittiFormatError, OSError) as exc:
+                raise click.ClickException(str(exc)) from exc
+            yield job, rec, t
+        return
+    from collections import deque
+    from concurrent.futures import ProcessPoolExecutor
+
+    from adi_prep.cache.lock import die_with_parent
+
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=die_with_parent)
+    try:
+        pending: deque = deque()
+        it = iter(jobs)
+        for job in it:
+            pending.append((job, pool.submit(_compute, job, prep)))
+            if len(pending) >= 2 * workers:
+                break
+        while pending:
+            job, fut = pending.popleft()
+            nxt = next(it, None)
+            if nxt is not None:
+                pending.append((nxt, pool.submit(_compute, nxt, prep)))
+            try:
+                rec, t = fut.result()
+            except (KittiFormatError, OSError) as exc:
+                raise click.ClickException(str(exc)) from exc
+            yield job, rec, t
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _predict_drive(loaded, drive_path: Path, writer: _Writer, prep, bev: bool, panels: bool = True,
+                   prep_workers: int = 1):
     import torch
     from roadseg_model.data.cache_dataset import frame_inputs
     from roadseg_model.inference import to_native
 
     try:
-        from adi_prep.cache.pipeline import compute_frame, drive_frame_jobs, drive_poses
+        from adi_prep.cache.pipeline import drive_frame_jobs, drive_poses
         from adi_prep.readers import KittiFormatError, RawDrive
     except ImportError as exc:  # pragma: no cover - adi_prep is part of this repository
         raise click.ClickException(f"--drive needs adi_prep's per-frame pipeline ({exc})") from exc
@@ -299,13 +353,11 @@ def _predict_drive(loaded, drive_path: Path, writer: _Writer, prep, bev: bool, p
             j.standard = True
     prep_s: list[float] = []
     model_s: list[float] = []
-    with click.progressbar(jobs, label="preprocessing + predicting", file=sys.stderr) as bar:
-        for job in bar:
+    t_loop = time.perf_counter()
+    label = f"preprocessing ({prep_workers} worker{'s' if prep_workers != 1 else ''}) + predicting"
+    with click.progressbar(length=len(jobs), label=label, file=sys.stderr) as bar:
+        for job, rec, t_prep in _prepared_frames(jobs, prep, prep_workers):
             t1 = time.perf_counter()
-            try:
-                rec = compute_frame(job, prep)
-            except (KittiFormatError, CacheError, OSError) as exc:
-                raise click.ClickException(str(exc)) from exc
             inputs = frame_inputs(rec.rgb, rec.adi, rec.adi_valid, loaded.size, cfg.inputs, loaded.adi_norm)
             t2 = time.perf_counter()
             with torch.no_grad():
@@ -315,11 +367,16 @@ def _predict_drive(loaded, drive_path: Path, writer: _Writer, prep, bev: bool, p
             if loaded.device.startswith("cuda"):
                 torch.cuda.synchronize()
             t3 = time.perf_counter()
-            prep_s.append(t2 - t1)
+            prep_s.append(t_prep + (t2 - t1))
             model_s.append(t3 - t2)
+            bar.update(1)
             writer.write(output_name(job.frame_id, ""), pred, rec.rgb, None)
             if panels:
                 writer.write_panel(output_name(job.frame_id, ""), rec.rgb,
                                    rec.adi.astype(np.float32) if cfg.uses_lidar else None,
                                    rec.adi_valid if cfg.uses_lidar else None, pred)
+    loop_s = time.perf_counter() - t_loop
+    click.echo(f"streamed: {len(jobs) / loop_s:.2f} frames/s ({loop_s / max(1, len(jobs)) * 1000:.1f} ms per frame "
+               f"with {prep_workers} preprocessing worker(s); preprocessing + model one after the other would be "
+               f"{(sum(prep_s) + sum(model_s)) / max(1, len(jobs)) * 1000:.1f} ms)")
     return prep_s, model_s, pose_s
