@@ -4,6 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from adi_prep._testing.fakedrive import (
+    P_RECT_02,
+    R_RECT_00,
+    VELO_TO_CAM_R,
+    VELO_TO_CAM_T,
+    FakeDriveConfig,
+    scan,
+)
 from adi_prep.adi import (
     AdiParams,
     NormalParams,
@@ -22,14 +30,6 @@ from adi_prep.adi import (
 from adi_prep.adi.formula import index_workspace, window_pairs
 from adi_prep.adi.plard import idw_fill, plard_window_adi
 from adi_prep.adi.targets import point_normals_reference, symmetric_eig3
-from adi_prep.cache.fakedrive import (
-    P_RECT_02,
-    R_RECT_00,
-    VELO_TO_CAM_R,
-    VELO_TO_CAM_T,
-    FakeDriveConfig,
-    scan,
-)
 from adi_prep.geometry import Projection, project_to_image, velo_to_image_matrix
 
 

@@ -9,8 +9,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from adi_prep._testing.fakedrive import FakeDriveConfig, write_fake_drive
 from adi_prep.cache import pipeline
-from adi_prep.cache.fakedrive import FakeDriveConfig, write_fake_drive
 from adi_prep.cache.inspect import describe_cache
 from adi_prep.cache.pipeline import PrepConfig, compute_frame, drive_frame_jobs, drive_poses, run_kitti
 from adi_prep.cache.reader import read_frame
@@ -224,7 +224,7 @@ def test_bench_preprocessing_reports_every_stage():
 def test_registered_scans_land_on_the_known_surfaces(fake_drive):
     """Scan t-2 registered into frame t with the job's transform, then mapped to the world with the true pose of t,
     lies on the fake street's analytic surfaces (ground z = 0, walls y = ±8) to the LiDAR's 1 cm noise."""
-    from adi_prep.cache.fakedrive import T_velo_imu
+    from adi_prep._testing.fakedrive import T_velo_imu
     from adi_prep.geometry import invert_rigid, transform_points
     from adi_prep.readers import read_velodyne_bin
 

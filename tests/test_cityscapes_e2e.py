@@ -290,8 +290,8 @@ def test_cityscapes_configurations_are_the_papers_rows(one_torch_thread):
 
 
 def test_dataset_refuses_to_mix_lidar_and_stereo_depth_caches(caches, tmp_path):
+    from roadseg_model._testing.toy_cache import toy_frames, write_cache
     from roadseg_model.data.cache_dataset import CacheDataset, DataError
-    from roadseg_model.data.toy_cache import toy_frames, write_cache
 
     kitti = write_cache(tmp_path / "kitti.h5", toy_frames(2, 64, 128))
     ds = CacheDataset([caches["val", "half"]], size=(64, 128), modality="rgb+lidar")

@@ -6,8 +6,8 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from roadseg_model._testing.toy_cache import toy_frames, write_cache
 from roadseg_model.data import IMAGENET_MEAN, IMAGENET_STD, AdiNorm, CacheDataset, DataError, compute_adi_norm
-from roadseg_model.data.toy_cache import toy_frames, write_cache
 
 
 @pytest.fixture()

@@ -10,8 +10,8 @@ import pytest
 import torch
 from click.testing import CliRunner
 from roadseg_cli.roadseg_main import main as roadseg
+from roadseg_model._testing.toy_cache import toy_frames, write_cache
 from roadseg_model.data import AdiNorm, CacheDataset
-from roadseg_model.data.toy_cache import toy_frames, write_cache
 from roadseg_model.inference import evaluate_dataset
 from roadseg_model.model import build_model, get_config
 from roadseg_model.training.checkpoint import model_checkpoint, save_atomic

@@ -9,7 +9,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from adi_prep.cache.fakedrive import FakeDriveConfig, write_fake_drive
+from adi_prep._testing.fakedrive import FakeDriveConfig, write_fake_drive
 from click.testing import CliRunner
 from roadseg_cli.adi_prep_main import main as adi_prep
 
@@ -127,7 +127,7 @@ def test_a_scan_with_too_few_points_is_an_error(drive, tmp_path):
 
 def test_train_refuses_a_cache_without_labels(drive, tmp_path):
     from roadseg_cli.roadseg_main import main as roadseg
-    from roadseg_model.data.toy_cache import toy_frames, write_cache
+    from roadseg_model._testing.toy_cache import toy_frames, write_cache
 
     # a raw-drive cache of a drive without road masks: every label 255
     d = copy_drive(drive, tmp_path)
@@ -376,7 +376,7 @@ def test_a_second_training_run_in_the_same_folder_is_refused(tmp_path):
 
     from adi_prep.cache.lock import OutputLock
     from roadseg_cli.roadseg_main import main as roadseg
-    from roadseg_model.data.toy_cache import toy_frames, write_cache
+    from roadseg_model._testing.toy_cache import toy_frames, write_cache
 
     good = write_cache(tmp_path / "good.h5", toy_frames(2, 32, 64, seed=0))
     run_dir = tmp_path / "run"

@@ -8,7 +8,7 @@ import cv2
 import h5py
 import numpy as np
 import pytest
-from adi_prep.cache.fakedrive import FakeDriveConfig, write_fake_drive
+from adi_prep._testing.fakedrive import FakeDriveConfig, write_fake_drive
 from click.testing import CliRunner
 from roadseg_cli.adi_prep_main import main
 

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from adi_prep._testing.simulate import SimConfig, simulate_drive
 from adi_prep.navigation.filter import DIM_X, error_state_F, kf_update, make_kalman_filter, position_scale
 from adi_prep.navigation.ins_gnss import (
     NavConfig,
@@ -15,7 +16,6 @@ from adi_prep.navigation.ins_gnss import (
     run_filter,
     smoother_solution,
 )
-from adi_prep.navigation.simulate import SimConfig, simulate_drive
 from adi_prep.readers.oxts import load_oxts
 from filterpy.kalman import KalmanFilter, rts_smoother
 

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from adi_prep._testing.simulate import SimConfig, simulate_drive
 from adi_prep.navigation.frames import C_enu_flu_from_C_b_n, T_world_imu_from_geodetic, rot_x, rot_z
 from adi_prep.navigation.ins_gnss import NavConfig, NavigationError
 from adi_prep.navigation.poses import (
@@ -15,7 +16,6 @@ from adi_prep.navigation.poses import (
     relative_velo_transforms,
     rpe_stats,
 )
-from adi_prep.navigation.simulate import SimConfig, simulate_drive
 
 
 def _pose(R: np.ndarray, t) -> np.ndarray:

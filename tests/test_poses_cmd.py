@@ -6,8 +6,8 @@ import json
 
 import numpy as np
 import pytest
+from adi_prep._testing.simulate import SimConfig, simulate_drive
 from adi_prep.navigation.frames import C_enu_flu_from_C_b_n, T_world_imu_from_geodetic
-from adi_prep.navigation.simulate import SimConfig, simulate_drive
 from adi_prep.readers.oxts import write_oxts_dir
 from adi_prep.readers.poses import read_poses_txt, write_poses_txt
 from click.testing import CliRunner

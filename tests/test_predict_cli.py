@@ -9,8 +9,8 @@ import torch
 from click.testing import CliRunner
 from roadseg_cli.roadseg_cmds.predict_cmd import depth_png, output_name
 from roadseg_cli.roadseg_main import main as roadseg
+from roadseg_model._testing.toy_cache import toy_frames, write_cache
 from roadseg_model.data import AdiNorm
-from roadseg_model.data.toy_cache import toy_frames, write_cache
 from roadseg_model.inference import dataset_for, iterate_predictions, load_model
 from roadseg_model.model import build_model, get_config
 from roadseg_model.training.checkpoint import model_checkpoint, save_atomic
@@ -75,7 +75,7 @@ def test_predict_errors(tmp_path):
 
 
 def test_predict_from_a_raw_drive_runs_the_preprocessing(tmp_path):
-    fakedrive = pytest.importorskip("adi_prep.cache.fakedrive")
+    fakedrive = pytest.importorskip("adi_prep._testing.fakedrive")
     drive = fakedrive.write_fake_drive(tmp_path / "raw", fakedrive.FakeDriveConfig(
         n_frames=2, n_beams=8, n_azimuth=300, image_scale=0.25))
     ck = _checkpoint(tmp_path, "paper-fusion-s", h=64, w=224)

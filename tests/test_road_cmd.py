@@ -8,8 +8,7 @@ import cv2
 import h5py
 import numpy as np
 import pytest
-from adi_prep.adi import standard_adi
-from adi_prep.cache.fakedrive import (
+from adi_prep._testing.fakedrive import (
     IMU_TO_VELO_R,
     IMU_TO_VELO_T,
     R_RECT_00,
@@ -18,6 +17,7 @@ from adi_prep.cache.fakedrive import (
     FakeDriveConfig,
     write_fake_drive,
 )
+from adi_prep.adi import standard_adi
 from adi_prep.cache.pipeline import split_road_frames
 from adi_prep.cache.reader import read_frame
 from adi_prep.geometry import velo_to_image_matrix

@@ -6,7 +6,7 @@ import os
 import subprocess
 import sys
 
-from roadseg_model.data.toy_cache import toy_frames, write_cache
+from roadseg_model._testing.toy_cache import toy_frames, write_cache
 from roadseg_model.training.checkpoint import load_checkpoint
 
 

@@ -12,7 +12,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 from roadseg_cli.roadseg_main import main as roadseg
-from roadseg_model.data.toy_cache import toy_frames, write_cache
+from roadseg_model._testing.toy_cache import toy_frames, write_cache
 from roadseg_model.model import get_config
 from roadseg_model.training import loop
 from roadseg_model.training.checkpoint import CheckpointError, load_checkpoint, save_atomic

@@ -1,7 +1,7 @@
 """`make bench` figures of the preprocessing: per-stage time per KITTI-size frame, fast vs reference ADI, fps.
 
 Frames come from ``adi_prep.synth`` (KITTI size: 375 x 1242, ~120,000 points per scan) when it can write a
-drive, else from :mod:`adi_prep.cache.fakedrive` (the same sizes); ``source`` in the result says which.  All
+drive; ``source`` in the result says which.  All
 timings are medians over frames, in seconds of wall time, measured in this single-threaded process (the hot
 paths make no BLAS calls); the ``*_cpu_s`` figures and ``stages_cpu`` are process CPU time, the better measure on a
 shared machine (wall time counts the waits for a busy core).
@@ -37,15 +37,10 @@ from adi_prep.readers import RawDrive, read_velodyne_bin
 
 
 def _make_drive(root: Path, frames: int) -> tuple[Path, str]:
-    try:
-        from adi_prep.synth.drive import DriveConfig, synth_drive
+    """A KITTI-size synthetic drive (a failure of the synthetic world is an error, not a different drive)."""
+    from adi_prep.synth.drive import DriveConfig, synth_drive
 
-        return synth_drive(root, DriveConfig(frames=frames, size="kitti")), "adi_prep.synth (kitti size)"
-    except Exception as exc:  # noqa: BLE001 - any failure of the synthetic world falls back to the fake drive
-        from adi_prep.cache.fakedrive import FakeDriveConfig, write_fake_drive
-
-        drive = write_fake_drive(root / "fake", FakeDriveConfig(n_frames=frames))
-        return drive, f"adi_prep.cache.fakedrive (synth unavailable: {type(exc).__name__})"
+    return synth_drive(root, DriveConfig(frames=frames, size="kitti")), "adi_prep.synth (kitti size)"
 
 
 def _median(values: list[float]) -> float:

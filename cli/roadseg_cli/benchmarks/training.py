@@ -24,8 +24,8 @@ def _median_s(fn: Callable[[], Any], repeats: int) -> float:
 
 def bench_training(quick: bool) -> dict[str, Any]:
     """Median seconds: devkit counts and BEV on a KITTI-size frame, a dataset item, a train step, validation."""
+    from roadseg_model._testing.toy_cache import toy_calib, toy_frames, write_cache
     from roadseg_model.data.cache_dataset import CacheDataset
-    from roadseg_model.data.toy_cache import toy_calib, toy_frames, write_cache
     from roadseg_model.losses import compute_loss
     from roadseg_model.metrics.bev import bev_homography, bev_lookup
     from roadseg_model.metrics.road import counts_from_label

@@ -1,11 +1,12 @@
-"""Navigation: Earth model, strapdown INS (NED), loosely-coupled INS/GNSS filter (15 navigation states + 3
-Gauss-Markov states of the OXTS position error, + 3 of its attitude error with attitude aiding), RTS smoother, poses.
+"""Navigation: Earth model, strapdown INS (NED), loosely-coupled INS/GNSS filter (15 navigation states, or 18 / 21
+with Gauss-Markov states of the OXTS position / attitude error), RTS smoother, poses.
 
 Modules: ``earth`` (WGS-84 radii, Somigliana gravity, Earth/transport rate, skew), ``frames`` (KITTI FLU/ENU <->
-Groves FRD/NED, exact local ENU world poses), ``ins`` (precise NED mechanization, one epoch and a fast loop),
-``filter`` (error-state F, discretisation, guarded filterpy update, RTS smoothers), ``ins_gnss`` (timestamp policy,
-measurements, the forward filter run, filter/smoother solutions), ``poses`` (per-scan T_world<-imu, covariances,
-relative LiDAR transforms, relative pose errors), ``report`` (pose report and plots), ``simulate`` (small OXTS
-simulator for tests), ``bench`` (``bench_navigation``). Entry point: ``poses.estimate_scan_poses`` (arrays) with
-``poses.drive_inputs`` (a readers.RawDrive); CLI: ``adi-prep poses``.
+Groves FRD/NED, exact local ENU world poses), ``so3`` (rotation vectors), ``ins`` (precise NED mechanization),
+``epochs`` (timestamp policy, IMU averaging), ``noise`` (IMU point-sampling model fitted to real OXTS),
+``oxts_checks`` (OXTS self-consistency), ``filter`` (error-state F, discretisation, StateLayout, guarded filterpy
+update, RTS smoothers), ``filter_records`` (NavConfig, typed records), ``ins_gnss`` (the forward filter's steps,
+filter/smoother solutions), ``poses`` (per-scan T_world<-imu, covariances, relative LiDAR transforms, relative pose
+errors), ``report`` (pose report and plots), ``fleet`` (the poses-fleet report). Entry point:
+``poses.estimate_scan_poses`` (arrays) with ``poses.drive_inputs`` (a readers.RawDrive); CLI: ``adi-prep poses``.
 """
