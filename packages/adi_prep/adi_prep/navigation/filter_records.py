@@ -7,6 +7,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from adi_prep.navigation.earth import ECC2, R0
 from adi_prep.navigation.epochs import Epochs, NavigationError, resolve_averaging
 from adi_prep.navigation.filter import StateLayout
 from adi_prep.navigation.frames import C_b_n_from_kitti_euler
@@ -245,3 +246,31 @@ def measurements_from_records(t: np.ndarray, rec: np.ndarray, w_b: np.ndarray, c
     return Measurements(pos, vel, np.maximum(np.nan_to_num(pa, nan=0.0) * per_axis, cfg.min_pos_sigma),
                         np.maximum(np.nan_to_num(va, nan=0.0) * per_axis, cfg.min_vel_sigma), usable, C,
                         pos_res, att_res)
+
+
+@dataclass
+class FilterInputs:
+    """What the forward pass needs, prepared once: grid, IMU step means, measurements, layout."""
+
+    epochs: Epochs
+    f_avg: np.ndarray  # (M-1, 3) FRD
+    w_avg: np.ndarray  # (M-1, 3)
+    point_samples: bool
+    meas: Measurements
+    is_meas: np.ndarray  # (M,) bool: a measurement epoch
+    layout: StateLayout
+    use_att: bool
+    dw: np.ndarray  # (M-1, 3) change of the sampled angular rate across each step
+    df: np.ndarray  # (M-1, 3) change of the sampled specific force
+    interp_step: np.ndarray  # (M-1,) bool: the step uses IMU values interpolated across a hole
+    config: NavConfig  # the configuration in force for this input rate (NavConfig.for_input)
+    scale_pos: np.ndarray  # (N, 3) per record: factor on the OXTS position error model (adaptive passes)
+    scale_att: np.ndarray  # (N, 3) per record: factor on the white OXTS attitude noise
+    problems: list[str] = field(default_factory=list)
+
+
+def position_scale_scalar(L: float, h: float) -> np.ndarray:
+    """position_scale for one epoch with scalar floats (R_N + h, (R_E + h) cos L, 1)."""
+    sL = math.sin(L)
+    e2s = 1.0 - ECC2 * sL * sL
+    return np.array([R0 * (1.0 - ECC2) / (e2s * math.sqrt(e2s)) + h, (R0 / math.sqrt(e2s) + h) * math.cos(L), 1.0])

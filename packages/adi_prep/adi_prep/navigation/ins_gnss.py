@@ -35,12 +35,11 @@ NIS statistics use the innovation before any inflation.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.stats import chi2
 
-from adi_prep.navigation.earth import ECC2, R0, skew
+from adi_prep.navigation.earth import skew
 from adi_prep.navigation.epochs import (
     Epochs,
     NavigationError,
@@ -66,16 +65,25 @@ from adi_prep.navigation.filter import (
     rts_smooth,
 )
 from adi_prep.navigation.filter_records import (
+    FilterInputs,
     FilterRun,
     Innovation,
-    Measurements,
     NavConfig,
     NavSolution,
     OxtsStep,
     Reconvergence,
     measurements_from_records,
+    position_scale_scalar,
 )
 from adi_prep.navigation.frames import C_b_n_from_kitti_euler
+from adi_prep.navigation.gating import (
+    MeasurementGroup,
+    PassState,
+    gate_groups,
+    measurement_groups,
+    measurement_noise_scales,
+    summarise_run,
+)
 from adi_prep.navigation.ins import NavState, mechanize
 from adi_prep.navigation.noise import rotate_body_variances, sampling_variances
 
@@ -83,31 +91,12 @@ __all__ = ["Epochs", "FilterRun", "Innovation", "NavConfig", "NavSolution", "Nav
            "Reconvergence", "clean_epochs", "filter_solution", "run_filter", "smoother_solution",
            "spline_interval_means"]
 
-#: attitude, velocity, position: the states inflated when the filter re-converges to a self-consistent OXTS
-NAV_INFLATE = slice(0, 9)
-#: target NIS per dimension after an inflation (the chi-square median is about 0.8 per dimension for 3)
-_RECONVERGE_TARGET = 1.0
-
-
-def _inflation(dt: float, corr_time: float) -> float:
-    """Variance inflation (1 + rho)/(1 - rho), rho = exp(-dt/T_c), for time-correlated measurement errors."""
-    if corr_time <= 0:
-        return 1.0
-    rho = math.exp(-dt / corr_time)
-    return (1.0 + rho) / (1.0 - rho)
-
-
-def _scale(L: float, h: float) -> np.ndarray:
-    """position_scale for one epoch with scalar floats (R_N + h, (R_E + h) cos L, 1)."""
-    sL = math.sin(L)
-    e2s = 1.0 - ECC2 * sL * sL
-    return np.array([R0 * (1.0 - ECC2) / (e2s * math.sqrt(e2s)) + h, (R0 / math.sqrt(e2s) + h) * math.cos(L), 1.0])
 
 
 def _apply_correction(pos: np.ndarray, vel: np.ndarray, C: np.ndarray, dx: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Correct a nominal solution with an error estimate: p -= dp, v -= dv, C = (I - [dpsi x]) C (reference §3)."""
-    p = pos - dx[POS] / _scale(float(pos[0]), float(pos[2]))
+    p = pos - dx[POS] / position_scale_scalar(float(pos[0]), float(pos[2]))
     v = vel - dx[VEL]
     a0, a1, a2 = (float(x) for x in dx[ATT])
     ang = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
@@ -121,27 +110,6 @@ def _apply_correction(pos: np.ndarray, vel: np.ndarray, C: np.ndarray, dx: np.nd
     return p, v, Rm @ C
 
 
-
-
-@dataclass
-class FilterInputs:
-    """What the forward pass needs, prepared once: grid, IMU step means, measurements, layout."""
-
-    epochs: Epochs
-    f_avg: np.ndarray  # (M-1, 3) FRD
-    w_avg: np.ndarray  # (M-1, 3)
-    point_samples: bool
-    meas: Measurements
-    is_meas: np.ndarray  # (M,) bool: a measurement epoch
-    layout: StateLayout
-    use_att: bool
-    dw: np.ndarray  # (M-1, 3) change of the sampled angular rate across each step
-    df: np.ndarray  # (M-1, 3) change of the sampled specific force
-    interp_step: np.ndarray  # (M-1,) bool: the step uses IMU values interpolated across a hole
-    config: NavConfig  # the configuration in force for this input rate (NavConfig.for_input)
-    scale_pos: np.ndarray  # (N, 3) per record: factor on the OXTS position error model (adaptive passes)
-    scale_att: np.ndarray  # (N, 3) per record: factor on the white OXTS attitude noise
-    problems: list[str] = field(default_factory=list)
 
 
 def prepare_inputs(t: np.ndarray, rec: np.ndarray, cfg: NavConfig, source: str,
@@ -225,150 +193,7 @@ def segment_noise(inp: FilterInputs, cfg: NavConfig, a: int, b: int, sig_now: fl
     return q_psd, extra
 
 
-@dataclass
-class _Pass:
-    """Mutable state of the forward pass between epochs."""
-
-    x: np.ndarray
-    P: np.ndarray
-    b_hat: np.ndarray  # (6,) accel, gyro bias removed from the IMU by the nominal solution
-    sig_now: float
-    scale_pos: np.ndarray  # (3,) factor on the OXTS position error model over the current segment
-    scale_att: np.ndarray  # (3,) factor on the attitude budget (white R, gyro sampling Q) over the segment
-    last_ok: dict[str, int]  # kind -> record index (position in time order) of the last accepted update
-    first_reject_t: dict[str, float | None]
-
-
-@dataclass
-class _Group:
-    """One measurement group at one epoch: z = H x + white (R_diag)."""
-
-    kind: str
-    z: np.ndarray
-    H: np.ndarray
-    R_diag: np.ndarray
-
-
-def measurement_groups(inp: FilterInputs, cfg: NavConfig, r: int, pos: np.ndarray, vel: np.ndarray,
-                       att: np.ndarray, dt_aid: float) -> list[_Group]:
-    """Position (+ attitude with aiding, + velocity if asked) measurement groups of record r at the nominal."""
-    lay, meas = inp.layout, inp.meas
-    H_pos = np.zeros((3, lay.n))
-    H_pos[:, POS] = -np.eye(3)
-    sig = cfg.pos_error_sigma(float(meas.pos_sigma[r]))
-    if lay.gm is not None:
-        H_pos[:, lay.gm] = np.eye(3)
-        R_pos = np.full(3, cfg.pos_white_sigma**2) * inp.scale_pos[r]
-    else:  # the whole OXTS position error is white
-        R_pos = (sig**2 + cfg.pos_white_sigma**2) * inp.scale_pos[r]
-    z_pos = (meas.pos[r] - pos) * _scale(float(pos[0]), float(pos[2]))
-    groups = [_Group("position", z_pos, H_pos, R_pos)]
-    if inp.use_att and np.all(np.isfinite(meas.C_b_n[r])):
-        D = att @ meas.C_b_n[r].T  # = I + [(dpsi_ins - dpsi_oxts) x]
-        H_att = np.zeros((3, lay.n))
-        H_att[:, ATT] = np.eye(3)
-        R_att = np.asarray(cfg.att_white_sigma_rad, dtype=float) ** 2
-        if lay.ga is not None:
-            H_att[:, lay.ga] = -np.eye(3)  # z = dpsi_ins - e_a + white
-        else:
-            R_att = R_att + np.asarray(cfg.att_sigma_rad, dtype=float) ** 2
-        R_att = R_att * inp.scale_att[r]
-        z_att = 0.5 * np.array([D[2, 1] - D[1, 2], D[0, 2] - D[2, 0], D[1, 0] - D[0, 1]])
-        groups.append(_Group("attitude", z_att, H_att, R_att))
-    if cfg.use_velocity and np.all(np.isfinite(meas.vel[r])):
-        H_vel = np.zeros((3, lay.n))
-        H_vel[:, VEL] = -np.eye(3)
-        infl = _inflation(dt_aid, cfg.vel_corr_time_s)
-        groups.append(_Group("velocity", meas.vel[r] - vel, H_vel, np.full(3, meas.vel_sigma[r] ** 2 * infl)))
-    return groups
-
-
-def _nis(g: _Group, x: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """Innovation y, its covariance S and d2 = y^T S^-1 y of one group against the prior (x, P)."""
-    y = g.z - g.H @ x
-    S = g.H @ P @ g.H.T + np.diag(g.R_diag)
-    return y, S, float(y @ np.linalg.solve(S, y))
-
-
-def _inflate_nav(P: np.ndarray, s: float) -> np.ndarray:
-    """D P D with D = sqrt(s) on attitude, velocity and position (keeps P positive definite and its correlations)."""
-    d = np.ones(P.shape[0])
-    d[NAV_INFLATE] = math.sqrt(s)
-    return P * d[:, None] * d[None, :]
-
-
-def _oxts_jumped(cfg: NavConfig, st: _Pass, rank: int, jumps: dict[str, np.ndarray]) -> bool:
-    """The OXTS position moved unlike its own velocity integral since the last accepted position update."""
-    cs, ts = jumps["position"], jumps["t"]
-    last = st.last_ok.get("position", 0)
-    moved = float(np.linalg.norm(cs[rank] - cs[last]))
-    return moved > cfg.oxts_jump_m + cfg.oxts_jump_m_per_s * float(ts[rank] - ts[last])
-
-
-def _reconverge(st: _Pass, g: _Group, y: np.ndarray) -> float:
-    """Inflate the navigation covariance until the group's NIS per dimension is _RECONVERGE_TARGET; the factor."""
-    s_tot = 1.0
-    for _ in range(40):
-        _, _, d2_now = _nis(g, st.x, st.P)
-        if d2_now <= _RECONVERGE_TARGET * len(y):
-            break
-        s = max(2.0, d2_now / (_RECONVERGE_TARGET * len(y)))
-        st.P = _inflate_nav(st.P, s)
-        s_tot *= s
-    return s_tot
-
-
-def _take_step(inp: FilterInputs, st: _Pass, g: _Group, y: np.ndarray) -> None:
-    """Widen the OXTS position error states by the step (15 states: re-converge the navigation states to it)."""
-    err = inp.layout.gm
-    if err is not None:
-        st.P = st.P.copy()
-        st.P[err, err] += np.diag(y**2)
-    else:  # the OXTS error is white in R
-        _, _, d2_now = _nis(g, st.x, st.P)
-        st.P = _inflate_nav(st.P, max(1.0, d2_now / len(y)))
-
-
-def gate_groups(inp: FilterInputs, cfg: NavConfig, st: _Pass, groups: list[_Group], t_k: float, r: int,
-                rank: int, jumps: dict[str, np.ndarray], gates: dict[int, float],
-                out_steps: list[OxtsStep], out_reconv: list[Reconvergence]) -> list[Innovation]:
-    """Decide each group (update / rejected / step / reconverged, module docstring); may widen or inflate st.P.
-
-    Position, with the OXTS having jumped relative to its velocity since the last accepted update: rejected; a
-    step once rejected for step_confirm_s, or as soon as it passes the gate again after rejections (the INS
-    uncertainty grew while it coasted: the offset is still the OXTS's, not motion). Position or attitude failing
-    the gate without such a jump (the OXTS attitude never jumps: it is its own 100 Hz INS, far better than an
-    integration of 10 Hz samples): the filter drifted and re-converges. Velocity failing the gate: rejected.
-    """
-    infos: list[Innovation] = []
-    for g in groups:
-        y, S, d2 = _nis(g, st.x, st.P)
-        passes = d2 <= gates[len(y)]
-        first = st.first_reject_t.get(g.kind)
-        jumped = g.kind == "position" and _oxts_jumped(cfg, st, rank, jumps)
-        if jumped and (not passes or first is not None):
-            if first is not None and (passes or t_k - first >= cfg.step_confirm_s):
-                _take_step(inp, st, g, y)
-                action = "step"
-                out_steps.append(OxtsStep(t_k, r, g.kind, y.copy(), float(t_k - first)))
-            else:
-                action = "rejected"
-                if first is None:
-                    st.first_reject_t[g.kind] = t_k
-        elif not passes and g.kind in ("position", "attitude"):
-            out_reconv.append(Reconvergence(t_k, r, g.kind, float(np.linalg.norm(y)), _reconverge(st, g, y)))
-            action = "reconverged"
-        else:
-            action = "update" if passes else "rejected"
-        if action != "rejected":
-            st.first_reject_t[g.kind] = None
-            st.last_ok[g.kind] = rank
-        infos.append(Innovation(t_k, r, g.kind, y.copy(), np.diag(S).copy(), d2, action != "rejected", action,
-                                g.R_diag.copy()))
-    return infos
-
-
-def _propagate(inp: FilterInputs, cfg: NavConfig, st: _Pass, a: int, b: int, out: dict) -> None:
+def _propagate(inp: FilterInputs, cfg: NavConfig, st: PassState, a: int, b: int, out: dict) -> None:
     """Mechanize epochs a..b, build Phi and Q, propagate P (and x where it is not zero); fills the arrays in out."""
     ep, lay = inp.epochs, inp.layout
     tau = np.diff(ep.t[a:b + 1])
@@ -411,7 +236,7 @@ def _propagate(inp: FilterInputs, cfg: NavConfig, st: _Pass, a: int, b: int, out
     st.P = P.copy()
 
 
-def _update_and_feedback(inp: FilterInputs, cfg: NavConfig, st: _Pass, groups: list[_Group],
+def _update_and_feedback(inp: FilterInputs, cfg: NavConfig, st: PassState, groups: list[MeasurementGroup],
                          infos: list[Innovation], k: int, kf, out: dict) -> None:
     """One joint Kalman update with the accepted groups, then the closed-loop feedback of the navigation states."""
     used = [g for g, i in zip(groups, infos, strict=True) if i.accepted]
@@ -438,64 +263,6 @@ def _update_and_feedback(inp: FilterInputs, cfg: NavConfig, st: _Pass, groups: l
         st.x[:DIM_NAV] = 0.0
     out["x_post"][k] = st.x
     out["P_post"][k] = st.P
-
-
-def _summarise(run_problems: list[str], infos: list[Innovation], steps: list[OxtsStep],
-               reconv: list[Reconvergence], cfg: NavConfig, source: str) -> None:
-    """Append the run's rejections, steps and re-convergences to its problems."""
-    rej = [i for i in infos if not i.accepted]
-    if rej:
-        kinds = ", ".join(f"{sum(i.kind == k for i in rej)} {k}" for k in ("position", "attitude", "velocity")
-                          if any(i.kind == k for i in rej))
-        run_problems.append(f"{source}: {len(rej)} measurements rejected by the chi-square gate "
-                            f"(p={cfg.gate_probability}; {kinds}); first at t={rej[0].t:.2f} s")
-    for s in steps:
-        unit = "m" if s.kind == "position" else "rad"
-        run_problems.append(f"{source}: OXTS {s.kind} stepped by {np.linalg.norm(s.step):.3f} {unit} at "
-                            f"t={s.t:.2f} s (it jumped relative to its own velocity/gyro and stayed; rejected for "
-                            f"{s.rejected_s:.1f} s): taken as a step of its error")
-    if reconv:
-        worst = max(reconv, key=lambda c: c.departure if c.kind == "position" else 0.0)
-        run_problems.append(f"{source}: the filter departed from a self-consistent OXTS {len(reconv)} times "
-                            f"(first at t={reconv[0].t:.2f} s, largest position departure {worst.departure:.3f} "
-                            "m): re-converged by inflating its covariance (not an OXTS step)")
-
-
-def measurement_noise_scales(run: FilterRun, t_rec: np.ndarray, scales: tuple[np.ndarray, np.ndarray],
-                             window_s: float, floor: float = 0.01, cap: float = 10.0
-                             ) -> tuple[np.ndarray, np.ndarray]:
-    """Windowed covariance matching (Mehra 1970) of the OXTS error model to a drive's accepted innovations.
-
-    For each record, over the accepted innovations within +-window_s/2 (the whole drive when fewer than 20):
-    attitude, the factor on the white R with R_hat = mean(y^2) - mean(H P H^T) (the OXTS attitude jitter, which
-    the records do not report); position, one factor on the whole OXTS position error (white R and wander PSD),
-    lambda = mean(y^2) / mean(S), applied to the current one. (Scaling the gyro sampling Q with the attitude R
-    instead was tried: 97 % of the real drives consistent instead of 99 %, and on the synthetic 10 Hz drive the
-    smoother's relative rotation 1.4 x the OXTS's instead of 1.02 x.)
-    t_rec (N,) record times; scales: the current (N, 3) factors (position, attitude). Clipped to [floor, cap].
-    """
-    out = []
-    for kind, current in (("position", scales[0]), ("attitude", scales[1])):
-        inn = [i for i in run.innovations if i.kind == kind and i.action == "update"]
-        if len(inn) < 20:
-            out.append(current)
-            continue
-        ti = np.array([i.t for i in inn])
-        cum = {k: np.vstack([np.zeros((1, 3)), np.cumsum(v, axis=0)]) for k, v in (
-            ("y2", np.array([i.y**2 for i in inn])), ("S", np.array([i.S_diag for i in inn])),
-            ("R", np.array([i.R_diag for i in inn])))}
-        lo = np.searchsorted(ti, t_rec - 0.5 * window_s, side="left")
-        hi = np.searchsorted(ti, t_rec + 0.5 * window_s, side="right")
-        few = hi - lo < 20
-        lo[few], hi[few] = 0, len(ti)
-        n = (hi - lo)[:, None]
-        m = {k: (c[hi] - c[lo]) / n for k, c in cum.items()}
-        if kind == "position":
-            ratio = m["y2"] / m["S"]
-        else:
-            ratio = np.maximum(m["y2"] - (m["S"] - m["R"]), floor * m["R"]) / m["R"]
-        out.append(np.clip(current * ratio, floor, cap))
-    return out[0], out[1]
 
 
 def run_filter(t: np.ndarray, rec: np.ndarray, cfg: NavConfig | None = None, source: str = "OXTS") -> FilterRun:
@@ -541,7 +308,7 @@ def _forward_pass(t: np.ndarray, rec: np.ndarray, cfg: NavConfig, source: str,
     out["att"][0] = C_b_n_from_kitti_euler(float(first["roll"]), float(first["pitch"]), float(first["yaw"]))
     P0 = initial_covariance(inp, cfg, r0)
     out["P_post"][0] = P0
-    st = _Pass(np.zeros(nx), P0.copy(), np.zeros(6), float(meas.pos_sigma[r0]), inp.scale_pos[r0].copy(),
+    st = PassState(np.zeros(nx), P0.copy(), np.zeros(6), float(meas.pos_sigma[r0]), inp.scale_pos[r0].copy(),
                inp.scale_att[r0].copy(), {}, {})
     # jump flags in record time order: rank of each kept record, cumulative jump counts per kind
     kept = ep.record[ep.record >= 0]
@@ -572,7 +339,7 @@ def _forward_pass(t: np.ndarray, rec: np.ndarray, cfg: NavConfig, source: str,
         infos += new
         _update_and_feedback(inp, cfg, st, groups, new, b, kf, out)
     problems = list(inp.problems)
-    _summarise(problems, infos, steps, reconv, cfg, source)
+    summarise_run(problems, infos, steps, reconv, cfg, source)
     return FilterRun(ep, cfg, lay, out["pos"], out["vel"], out["att"], out["bias"], out["x_post"], out["P_post"],
                      out["x_prior"], out["Phi"], out["Q"], out["corrections"],
                      np.asarray(out["upd_idx"], dtype=np.int64), np.asarray(out["upd_P"]).reshape(-1, nx, nx),
