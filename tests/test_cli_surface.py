@@ -10,7 +10,7 @@ from click.testing import CliRunner
 from roadseg_cli.adi_prep_main import main as adi_prep_main
 from roadseg_cli.roadseg_main import main as roadseg_main
 
-ADI_PREP_COMMANDS = ["synth", "inspect", "poses", "poses-fleet", "kitti", "road", "export-png"]
+ADI_PREP_COMMANDS = ["synth", "inspect", "poses", "poses-fleet", "kitti", "road", "match-road", "export-png"]
 ROADSEG_COMMANDS = ["summary", "train", "eval", "predict", "export", "ablate", "paper"]
 
 

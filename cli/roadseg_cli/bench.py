@@ -97,7 +97,11 @@ def run_benchmarks(quick: bool) -> dict[str, Any]:
     from roadseg_cli.benchmarks.engines import bench_engines
 
     results["engines"] = _section("inference engines vs fp32 eager (CPU)", bench_engines, quick)
+    from roadseg_cli.benchmarks.match_road import bench_match_road
     from roadseg_cli.benchmarks.streaming import bench_streamed
+
+    # the matcher's index: the quick set (1,000 KITTI-size raw frames) in both modes, extrapolated to 40k
+    results["match_road"] = _section("adi-prep match-road: index and matching", bench_match_road, True)
 
     results["streamed"] = _section("predict --drive: sequential vs streamed", bench_streamed, quick)
 

@@ -36,6 +36,31 @@ from adi_prep.geometry.projection import merge_projections, project_to_image, ve
 from adi_prep.readers import RawDrive, read_velodyne_bin
 
 
+def _checksum_cost(records: list, tmp_path: Path, H: int, W: int) -> dict[str, float]:
+    """CPU seconds per frame writing the frame datasets (lzf, rgb raw) with and without Fletcher-32 checksums."""
+    import h5py
+    from adi_prep.cache.writer import FRAME_DATASETS, RAW_UNDER_LZF
+
+    out: dict[str, float] = {}
+    for fl in (False, True):
+        best = float("inf")
+        for rep in range(3):
+            path = tmp_path / f"fl{int(fl)}_{rep}.h5"
+            c0 = time.process_time()
+            with h5py.File(path, "w") as f:
+                for name, (dtype, shape) in FRAME_DATASETS.items():
+                    comp = {} if name in RAW_UNDER_LZF else {"compression": "lzf"}
+                    ds = f.create_dataset(name, shape=(len(records), *shape(H, W)), dtype=dtype,
+                                          chunks=(1, *shape(H, W)), fletcher32=fl, **comp)
+                    for i, rec in enumerate(records):
+                        ds[i] = np.asarray(getattr(rec, name)).astype(dtype, copy=False)
+            best = min(best, (time.process_time() - c0) / max(1, len(records)))
+            path.unlink()
+        out["with_checksum_cpu_s" if fl else "without_checksum_cpu_s"] = best
+    out["checksum_cost_cpu_s"] = out["with_checksum_cpu_s"] - out["without_checksum_cpu_s"]
+    return out
+
+
 def _make_drive(root: Path, frames: int) -> tuple[Path, str]:
     """A KITTI-size synthetic drive (a failure of the synthetic world is an error, not a different drive)."""
     from adi_prep.synth.drive import DriveConfig, synth_drive
@@ -63,9 +88,12 @@ def bench_preprocessing(quick: bool) -> dict:
         stages: dict[str, list[float]] = {}
         stages_cpu: dict[str, list[float]] = {}
         frame_cpu, steady_cpu = [], []
+        records = []
         for job in jobs:
             c0 = time.process_time()
             rec = compute_frame(job, config)
+            if len(records) < 6:
+                records.append(rec)
             frame_cpu.append(time.process_time() - c0)
             t0, c0 = time.perf_counter(), time.process_time()
             writer.write(job.slot, rec)
@@ -78,6 +106,7 @@ def bench_preprocessing(quick: bool) -> dict:
             for k, v in rec.timings_cpu.items():
                 stages_cpu.setdefault(k, []).append(v)
         writer.close()
+        checksum = _checksum_cost(records, tmp_path, H, W)
 
         # the core: registration + projection + 3-channel ADI of scans already in memory (no file reading)
         calib = drive.calib
@@ -149,6 +178,7 @@ def bench_preprocessing(quick: bool) -> dict:
             "hdf5_write": med.get("hdf5_write", 0.0),
         },
         "stages_cpu": {k: _median(v) for k, v in stages_cpu.items()},
+        "fletcher32": checksum,
         "baselines": {
             "registration_projection_3ch_adi_s": core_s,
             "registration_projection_3ch_adi_cpu_s": _median(core_cpu),

@@ -21,13 +21,16 @@ import click
 
 from roadseg_cli.options import check_output
 
+_COMMAND = {"roadseg_cli.adi_prep_main": "adi-prep", "roadseg_cli.roadseg_main": "roadseg"}
+
 
 def _run(args: list[str], log) -> None:
-    """Run one step (python -m <module> ...), echoing it; a failing step stops the recipe with its exit code."""
-    log("$ " + " ".join(shlex.quote(a) for a in args[2:]))
+    """Run one step (python -m <module> ...), echoing it as the command a user types; a failing step stops."""
+    shown = " ".join([_COMMAND.get(args[2], args[2])] + [shlex.quote(a) for a in args[3:]])
+    log(f"$ {shown}")
     rc = subprocess.call(args)
     if rc != 0:
-        raise click.ClickException(f"step failed (exit {rc}): {' '.join(args[2:])}")
+        raise click.ClickException(f"step failed (exit {rc}): {shown}")
 
 
 def adi_prep(*args: str) -> list[str]:

@@ -15,6 +15,7 @@ import re
 from collections.abc import Callable
 from contextlib import nullcontext
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -37,16 +38,18 @@ def fold_batchnorm(model: nn.Module) -> tuple[nn.Module, int]:
             names = list(module._modules)
             for a, b in zip(names[:-1], names[1:], strict=True):
                 conv, bn = module._modules[a], module._modules[b]
-                if conv is not None and bn is not None and _foldable(conv, bn):
+                if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d) and _foldable(conv, bn):
                     module._modules[a] = fuse_conv_bn_eval(conv, bn)
                     module._modules[b] = nn.Identity()
                     n += 1
         for name, child in list(module._modules.items()):
             match = re.fullmatch(r"conv(\d+)", name)
-            bn = module._modules.get(f"bn{match.group(1)}") if match else None
-            if child is not None and bn is not None and _foldable(child, bn):
-                setattr(module, name, fuse_conv_bn_eval(child, bn))
-                setattr(module, f"bn{match.group(1)}", nn.Identity())  # type: ignore[union-attr]
+            if match is None:
+                continue
+            pair = module._modules.get(f"bn{match.group(1)}")
+            if isinstance(child, nn.Conv2d) and isinstance(pair, nn.BatchNorm2d) and _foldable(child, pair):
+                setattr(module, name, fuse_conv_bn_eval(child, pair))
+                setattr(module, f"bn{match.group(1)}", nn.Identity())
                 n += 1
     return m, n
 
@@ -92,7 +95,7 @@ def make_engine(model: nn.Module, name: str, device: str = "cpu") -> Engine:
     return Engine(name, _runner(compiled, None, False), f"{n} pairs folded, torch.compile")
 
 
-def _runner(model: nn.Module, memory_format, bf16: bool, device: str = "cpu"):
+def _runner(model: Callable[..., Any], memory_format, bf16: bool, device: str = "cpu"):
     """The inference closure: no grad, optional NHWC inputs and bf16 autocast; outputs back in fp32."""
     def run(rgb: Tensor | None, lidar: Tensor | None) -> dict[str, Tensor]:
         if memory_format is not None:
