@@ -54,7 +54,11 @@ bench-gpu: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/ruff format --check . || true
+	$(BIN)/ruff format --check .
+	$(BIN)/mypy
+
+# what CI runs (.ci/run): the quality gate, then the tests
+check: lint test
 
 format: $(STAMP)
 	$(BIN)/ruff check --fix .

@@ -31,10 +31,11 @@ def test_mean_over_seeds_and_table() -> None:
     mean = _mean_over_seeds([{"overall": m, "dark": m}, {"overall": m2, "dark": m2, "bright": m2}])
     assert mean["overall"]["MaxF"] == 85.0 and mean["overall"]["MaxF_std"] == 5.0
     assert "bright" not in mean  # only keys every seed has
-    result = {"rows": [{"row": PAPER_ROWS[0][0], "config": PAPER_ROWS[0][1], "metrics": mean, "runtime_s": 0.5}],
-              "runtime_size": [384, 1280],
-              "config": {"frames_per_category": 4, "backbone": "b", "epochs": 1, "height": 64, "width": 96,
-                         "seeds": [0, 1]}}
+    result = {
+        "rows": [{"row": PAPER_ROWS[0][0], "config": PAPER_ROWS[0][1], "metrics": mean, "runtime_s": 0.5}],
+        "runtime_size": [384, 1280],
+        "config": {"frames_per_category": 4, "backbone": "b", "epochs": 1, "height": 64, "width": 96, "seeds": [0, 1]},
+    }
     table = markdown_table(result)
     header, rule, row = table.splitlines()[:3]
     assert header.count("|") == rule.count("|") == row.count("|")  # row labels must not break the columns

@@ -36,9 +36,15 @@ from adi_prep.geometry import Projection, project_to_image, velo_to_image_matrix
 def hand_projection(pix, xyz, H=20, W=20) -> Projection:
     pix = np.asarray(pix)
     xyz = np.asarray(xyz, dtype=np.float32)
-    return Projection(u=pix[:, 0].astype(np.int32), v=pix[:, 1].astype(np.int32), xyz=xyz,
-                      depth=np.linalg.norm(xyz, axis=1).astype(np.float32), index=np.arange(len(pix)),
-                      height=H, width=W)
+    return Projection(
+        u=pix[:, 0].astype(np.int32),
+        v=pix[:, 1].astype(np.int32),
+        xyz=xyz,
+        depth=np.linalg.norm(xyz, axis=1).astype(np.float32),
+        index=np.arange(len(pix)),
+        height=H,
+        width=W,
+    )
 
 
 def kitti_P(scale: float = 1.0) -> np.ndarray:
@@ -117,11 +123,17 @@ def test_fast_equals_reference_on_random_points():
     H, W, n = 30, 40, 500
     lin = rng.choice(H * W, n, replace=False)
     xyz = rng.uniform([5, -5, -2], [15, 5, 2], (n, 3)).astype(np.float32)
-    proj = Projection(u=(lin % W).astype(np.int32), v=(lin // W).astype(np.int32), xyz=xyz,
-                      depth=xyz[:, 0].copy(), index=np.arange(n), height=H, width=W)
+    proj = Projection(
+        u=(lin % W).astype(np.int32),
+        v=(lin // W).astype(np.int32),
+        xyz=xyz,
+        depth=xyz[:, 0].copy(),
+        index=np.arange(n),
+        height=H,
+        width=W,
+    )
     for params in (AdiParams(), AdiParams(window_h=5, window_w=9, max_3d_dist_m=2.0, max_3d_dist_rel=0.1)):
-        np.testing.assert_allclose(adi_values(proj, params), adi_values_reference(proj, params), rtol=1e-5,
-                                   atol=1e-6)
+        np.testing.assert_allclose(adi_values(proj, params), adi_values_reference(proj, params), rtol=1e-5, atol=1e-6)
 
 
 def test_fast_equals_reference_on_a_street_scan(street_scan):
@@ -202,8 +214,14 @@ def test_normals_of_ground_and_wall(street_scan):
 
 def test_eig3_degenerate_and_diagonal_cases():
     # diagonal (the cross products of two rows can vanish), repeated eigenvalues, a zero matrix
-    A = np.array([[[3.0, 0, 0], [0, 1, 0], [0, 0, 2]], [[1.0, 0, 0], [0, 1, 0], [0, 0, 5]],
-                  [[2.0, 1, 0], [1, 2, 0], [0, 0, 0]], [[0.0, 0, 0], [0, 0, 0], [0, 0, 0]]])
+    A = np.array(
+        [
+            [[3.0, 0, 0], [0, 1, 0], [0, 0, 2]],
+            [[1.0, 0, 0], [0, 1, 0], [0, 0, 5]],
+            [[2.0, 1, 0], [1, 2, 0], [0, 0, 0]],
+            [[0.0, 0, 0], [0, 0, 0], [0, 0, 0]],
+        ]
+    )
     l0, l1, l2, vec = symmetric_eig3(A[:, 0, 0], A[:, 0, 1], A[:, 0, 2], A[:, 1, 1], A[:, 1, 2], A[:, 2, 2])
     np.testing.assert_allclose(np.stack([l0, l1, l2], 1), [[1, 2, 3], [1, 1, 5], [0, 1, 3], [0, 0, 0]], atol=1e-9)
     # by hand: the smallest eigenvector is y for the first, in the x-y plane for the second, z for the third

@@ -57,8 +57,9 @@ def test_state_dict_names_and_shapes_match_official_keys(key_files, name):
 @pytest.mark.parametrize("name", ["hrnet_w18_small_v2", "hrnet_w32"])
 def test_parameter_count_equals_stated_backbone_count(key_files, name):
     header, _ = key_files[name]
-    expected = int(header["Backbone parameter count (excluding incre_modules, downsamp_modules, final_layer, "
-                          "classifier)"])
+    expected = int(
+        header["Backbone parameter count (excluding incre_modules, downsamp_modules, final_layer, classifier)"]
+    )
     assert sum(p.numel() for p in build_hrnet(name).parameters()) == expected
     if name == "hrnet_w32":
         assert expected == 29305536

@@ -52,8 +52,12 @@ def test_fabricated_checkpoint_loads_with_only_head_keys_left_over(small_ckpt, k
     assert b.head_keys_ignored == n_head
     assert b.loaded == len(sd) - n_head == 864
     own = backbone.state_dict()
-    for key in ("conv1.weight", "layer1.0.downsample.1.running_var", "stage4.1.fuse_layers.3.2.0.0.weight",
-                "transition3.3.0.1.bias"):
+    for key in (
+        "conv1.weight",
+        "layer1.0.downsample.1.running_var",
+        "stage4.1.fuse_layers.3.2.0.0.weight",
+        "transition3.3.0.1.bias",
+    ):
         assert torch.equal(own[key], sd[key]), key
     assert report.path == str(path) and "ignored 126 classification-head keys, 0 missing" in str(report)
 
@@ -65,8 +69,9 @@ def test_bare_state_dict_without_num_batches_tracked_loads(tmp_path, keys_dir):
     backbone = build_hrnet("hrnet_w32")
     report = load_pretrained(backbone, path)
     assert report.ok
-    assert torch.equal(backbone.state_dict()["stage4.2.branches.3.3.conv2.weight"],
-                       sd["stage4.2.branches.3.3.conv2.weight"])
+    assert torch.equal(
+        backbone.state_dict()["stage4.2.branches.3.3.conv2.weight"], sd["stage4.2.branches.3.3.conv2.weight"]
+    )
 
 
 def test_fusion_model_loads_both_backbones_or_one(small_ckpt):

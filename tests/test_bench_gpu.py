@@ -12,9 +12,30 @@ def test_bench_gpu_runs_on_cpu_and_writes_its_files(tmp_path):
     n = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        rc = main(["--device", "cpu", "--backbone", "hrnet_w18_small_v2", "--height", "64", "--width", "128",
-                   "--runs", "1", "--batch", "2", "--configs", "paper-rgb-s,paper-fusion-sd-n", "--drive-frames", "3",
-                   "--drive-size", "small", "--out", str(tmp_path)])
+        rc = main(
+            [
+                "--device",
+                "cpu",
+                "--backbone",
+                "hrnet_w18_small_v2",
+                "--height",
+                "64",
+                "--width",
+                "128",
+                "--runs",
+                "1",
+                "--batch",
+                "2",
+                "--configs",
+                "paper-rgb-s,paper-fusion-sd-n",
+                "--drive-frames",
+                "3",
+                "--drive-size",
+                "small",
+                "--out",
+                str(tmp_path),
+            ]
+        )
     finally:
         torch.set_num_threads(n)
     assert rc == 0

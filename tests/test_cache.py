@@ -39,12 +39,18 @@ GT = PrepConfig(pose_source="groundtruth")
 
 def test_layout_follows_the_architecture(full_cache, fake_drive):
     with h5py.File(full_cache, "r") as f:
-        expect = {"rgb": (np.uint8, (N_FRAMES, 188, 621, 3)), "adi": (np.float16, (N_FRAMES, 188, 621, 3)),
-                  "adi_valid": (np.bool_, (N_FRAMES, 188, 621, 3)), "depth": (np.float16, (N_FRAMES, 188, 621)),
-                  "normals": (np.float16, (N_FRAMES, 188, 621, 3)),
-                  "normals_valid": (np.bool_, (N_FRAMES, 188, 621)), "label": (np.uint8, (N_FRAMES, 188, 621)),
-                  "timestamps_ns": (np.int64, (N_FRAMES,)), "poses": (np.float64, (N_FRAMES, 4, 4)),
-                  "written": (np.bool_, (N_FRAMES,))}
+        expect = {
+            "rgb": (np.uint8, (N_FRAMES, 188, 621, 3)),
+            "adi": (np.float16, (N_FRAMES, 188, 621, 3)),
+            "adi_valid": (np.bool_, (N_FRAMES, 188, 621, 3)),
+            "depth": (np.float16, (N_FRAMES, 188, 621)),
+            "normals": (np.float16, (N_FRAMES, 188, 621, 3)),
+            "normals_valid": (np.bool_, (N_FRAMES, 188, 621)),
+            "label": (np.uint8, (N_FRAMES, 188, 621)),
+            "timestamps_ns": (np.int64, (N_FRAMES,)),
+            "poses": (np.float64, (N_FRAMES, 4, 4)),
+            "written": (np.bool_, (N_FRAMES,)),
+        }
         for name, (dtype, shape) in expect.items():
             assert f[name].dtype == dtype and f[name].shape == shape, name
         for name in ("rgb", "adi", "depth", "label"):
@@ -168,8 +174,7 @@ def test_bad_scan_stops_or_is_left_out(fake_drive, tmp_path):
     assert summary.skipped == ["0000000002"]
     assert any("0000000002.bin" in p for p in summary.problems)
     with h5py.File(tmp_path / "b.h5", "r") as f:
-        assert [x.decode() for x in f["frame_ids"][()]] == ["0000000000", "0000000001", "0000000003",
-                                                             "0000000004"]
+        assert [x.decode() for x in f["frame_ids"][()]] == ["0000000000", "0000000001", "0000000003", "0000000004"]
         assert f["written"][()].all() and f.attrs["complete"]
         assert any("0000000002.bin" in p for p in json.loads(f.attrs["problems"]))
     # frame 3's channel 1 (scan 2 unreadable) fell back to scan 3 itself

@@ -93,13 +93,16 @@ def test_read_real_format_camera_file_and_round_trip(tmp_path):
     assert read_camera_json(q) == cam
 
 
-@pytest.mark.parametrize("text, problem", [
-    ("{not json", "not a readable JSON"),
-    ('{"intrinsic": {"fx": 1, "fy": 1, "u0": 0, "v0": 0}}', "no 'extrinsic'"),
-    (REAL_CAMERA_TEXT.replace('"fx": 2262.52', '"fx": "big"'), "'intrinsic.fx' must be a finite number"),
-    (REAL_CAMERA_TEXT.replace('"baseline": 0.209313,', ''), "'extrinsic.baseline'"),
-    (REAL_CAMERA_TEXT.replace('"fy": 2265.3017905988554', '"fy": 0'), "'fy' must be > 0"),
-])
+@pytest.mark.parametrize(
+    "text, problem",
+    [
+        ("{not json", "not a readable JSON"),
+        ('{"intrinsic": {"fx": 1, "fy": 1, "u0": 0, "v0": 0}}', "no 'extrinsic'"),
+        (REAL_CAMERA_TEXT.replace('"fx": 2262.52', '"fx": "big"'), "'intrinsic.fx' must be a finite number"),
+        (REAL_CAMERA_TEXT.replace('"baseline": 0.209313,', ""), "'extrinsic.baseline'"),
+        (REAL_CAMERA_TEXT.replace('"fy": 2265.3017905988554', '"fy": 0'), "'fy' must be > 0"),
+    ],
+)
 def test_bad_camera_files_name_file_and_problem(tmp_path, text, problem):
     p = tmp_path / "x_camera.json"
     p.write_text(text)
@@ -137,7 +140,7 @@ def _write_frame(root, split, city, seq, size=(8, 16), labels=True, disparity=No
     write_camera_json(paths["camera"], CityscapesCamera(baseline=0.2, fx=10.0, fy=10.0, u0=w / 2, v0=h / 2))
     if labels:
         ids = np.full((h, w), 8, np.uint8)
-        ids[h // 2:] = 7
+        ids[h // 2 :] = 7
         write_label_ids(paths["label"], ids)
     return paths
 
@@ -217,8 +220,19 @@ def test_half_depth_nearest_valid_and_half_label_majority():
 # ---- dense ADI and normals ------------------------------------------------------------------------------------------
 def _street(rng, H=36, W=72):
     """A dense depth image of a ground plane with a box in front of a wall, with holes and noise."""
-    cam = CityscapesCamera(baseline=0.2, fx=90.0, fy=92.0, u0=W / 2 - 0.3, v0=H / 2 + 0.2, x=1.7, y=0.1, z=1.22,
-                           yaw=-0.02, pitch=0.04, roll=0.01)
+    cam = CityscapesCamera(
+        baseline=0.2,
+        fx=90.0,
+        fy=92.0,
+        u0=W / 2 - 0.3,
+        v0=H / 2 + 0.2,
+        x=1.7,
+        y=0.1,
+        z=1.22,
+        yaw=-0.02,
+        pitch=0.04,
+        roll=0.01,
+    )
     v = np.arange(H, dtype=np.float64)[:, None] * np.ones((1, W))
     ray_y = (v - cam.v0) / cam.fy
     with np.errstate(divide="ignore"):

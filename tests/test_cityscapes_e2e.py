@@ -132,7 +132,7 @@ def test_half_resolution_cache(city_root, caches):
         expect = np.zeros((64, 128), np.uint8)
         for r in range(64):
             for c in range(128):
-                vals, counts = np.unique(lab_full[2 * r:2 * r + 2, 2 * c:2 * c + 2], return_counts=True)
+                vals, counts = np.unique(lab_full[2 * r : 2 * r + 2, 2 * c : 2 * c + 2], return_counts=True)
                 top = counts == counts.max()
                 expect[r, c] = vals[top][0] if top.sum() == 1 else 255
         assert np.array_equal(f["label"][0], expect)
@@ -195,15 +195,54 @@ def test_train_and_eval_on_the_synthetic_caches(caches, tmp_path, one_torch_thre
 
     config = "city-fusion-sn-n" if "city-fusion-sn-n" in CONFIGS else "paper-fusion-sd-n"
     run = tmp_path / "run"
-    r = CliRunner().invoke(roadseg, [
-        "train", "--train", str(caches["train", "half"]), "--val", str(caches["val", "half"]), "--config", config,
-        "--backbone", "hrnet_w18_small_v2", "--out", str(run), "--epochs", "1", "--max-steps-per-epoch", "2",
-        "--batch-size", "2", "--height", "64", "--width", "128", "--workers", "0", "--quiet", "--device", "cpu"])
+    r = CliRunner().invoke(
+        roadseg,
+        [
+            "train",
+            "--train",
+            str(caches["train", "half"]),
+            "--val",
+            str(caches["val", "half"]),
+            "--config",
+            config,
+            "--backbone",
+            "hrnet_w18_small_v2",
+            "--out",
+            str(run),
+            "--epochs",
+            "1",
+            "--max-steps-per-epoch",
+            "2",
+            "--batch-size",
+            "2",
+            "--height",
+            "64",
+            "--width",
+            "128",
+            "--workers",
+            "0",
+            "--quiet",
+            "--device",
+            "cpu",
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert (run / "last.pt").is_file() and (run / "best.pt").is_file()
     metrics = tmp_path / "m.json"
-    r = CliRunner().invoke(roadseg, ["eval", "--ckpt", str(run / "last.pt"), "--data", str(caches["val", "half"]),
-                                     "--json", str(metrics), "--device", "cpu"])
+    r = CliRunner().invoke(
+        roadseg,
+        [
+            "eval",
+            "--ckpt",
+            str(run / "last.pt"),
+            "--data",
+            str(caches["val", "half"]),
+            "--json",
+            str(metrics),
+            "--device",
+            "cpu",
+        ],
+    )
     assert r.exit_code == 0, r.output
     res = json.loads(metrics.read_text())
     assert set(res["perspective"]) == {"overall", *CITIES["val"]}
@@ -273,8 +312,11 @@ def test_adi_prep_synth_cityscapes_through_the_group(tmp_path):
 def test_cityscapes_configurations_are_the_papers_rows(one_torch_thread):
     from roadseg_model.model import CONFIGS, build_model, get_config
 
-    expected = {"city-rgb-s": ("rgb", ("S",), ("S",)), "city-rgb-sd-n": ("rgb", ("S", "D"), ("S", "D", "N")),
-                "city-fusion-sn-n": ("rgb+lidar", ("S", "N"), ("S", "D", "N"))}
+    expected = {
+        "city-rgb-s": ("rgb", ("S",), ("S",)),
+        "city-rgb-sd-n": ("rgb", ("S", "D"), ("S", "D", "N")),
+        "city-fusion-sn-n": ("rgb+lidar", ("S", "N"), ("S", "D", "N")),
+    }
     for name, (inputs, tasks, aux) in expected.items():
         cfg = CONFIGS[name]
         assert (cfg.name, cfg.inputs, cfg.tasks, cfg.aux_tasks) == (name, inputs, tasks, aux)

@@ -44,8 +44,9 @@ class FixedOutputs(nn.Module):
 
     def forward(self, rgb, lidar):
         b = rgb.shape[0]
-        z = torch.stack([torch.tensor(np.vectorize(_logit)(self.road_values[self.k + i]), dtype=torch.float32)
-                         for i in range(b)])
+        z = torch.stack(
+            [torch.tensor(np.vectorize(_logit)(self.road_values[self.k + i]), dtype=torch.float32) for i in range(b)]
+        )
         out = {"S": torch.stack([torch.zeros_like(z), z], dim=1)}
         if self.depth is not None:
             out["D"] = torch.stack([torch.tensor(self.depth[self.k + i], dtype=torch.float32)[None] for i in range(b)])
@@ -74,8 +75,7 @@ def test_metrics_match_a_hand_computation(tmp_path):
     ds = CacheDataset([cache], size=(H, W), modality="rgb", adi_norm=AdiNorm((0.0,) * 3, (1.0,) * 3))
     depth = [np.full((H, W), 20.0), np.where(np.arange(W)[None, :] < 32, 10.0, 40.0).repeat(H, 0)]
     model = FixedOutputs(preds, depth)
-    res = evaluate_dataset(model, get_config("paper-rgb-sd", backbone="hrnet_w18_small_v2"), ds, batch_size=1,
-                           bev=True)
+    res = evaluate_dataset(model, get_config("paper-rgb-sd", backbone="hrnet_w18_small_v2"), ds, batch_size=1, bev=True)
     per = res["perspective"]
     assert set(per) == {"overall", "um", "uu"}
     # um: road 200, non-road 100 -> perfect from k = 101
@@ -104,8 +104,11 @@ def _checkpoint(tmp_path, name="paper-rgb-s"):
     cfg = get_config(name, backbone="hrnet_w18_small_v2")
     torch.manual_seed(0)
     model = build_model(cfg)
-    conf = {"model": cfg.to_dict(), "train": {"height": 32, "width": 64},  # network size below the native 64x128
-            "adi_norm": AdiNorm((0.5,) * 3, (0.3,) * 3).to_dict()}
+    conf = {
+        "model": cfg.to_dict(),
+        "train": {"height": 32, "width": 64},  # network size below the native 64x128
+        "adi_norm": AdiNorm((0.5,) * 3, (0.3,) * 3).to_dict(),
+    }
     return save_atomic(model_checkpoint(model, conf), tmp_path / f"{name}.pt")
 
 

@@ -29,8 +29,11 @@ def ckpt(tmp_path_factory):
     d = tmp_path_factory.mktemp("export")
     cfg = get_config("paper-rgb-sd", backbone="hrnet_w18_small_v2")
     torch.manual_seed(0)
-    conf = {"model": cfg.to_dict(), "train": {"height": 32, "width": 64},
-            "adi_norm": AdiNorm((0.1,) * 3, (0.2,) * 3).to_dict()}
+    conf = {
+        "model": cfg.to_dict(),
+        "train": {"height": 32, "width": 64},
+        "adi_norm": AdiNorm((0.1,) * 3, (0.2,) * 3).to_dict(),
+    }
     return save_atomic(model_checkpoint(build_model(cfg), conf), d / "m.pt")
 
 
@@ -98,6 +101,7 @@ def test_export_refuses_a_wrong_model(tmp_path):
 
 @pytest.mark.skipif(importlib.util.find_spec("onnx") is not None, reason="onnx is installed")
 def test_onnx_without_the_package_gives_a_clear_message(ckpt, tmp_path):
-    r = CliRunner().invoke(roadseg, ["export", "--ckpt", str(ckpt), "--format", "onnx", "--out",
-                                     str(tmp_path / "m.onnx")])
+    r = CliRunner().invoke(
+        roadseg, ["export", "--ckpt", str(ckpt), "--format", "onnx", "--out", str(tmp_path / "m.onnx")]
+    )
     assert r.exit_code == 1 and "needs the 'onnx' package" in r.output and "Traceback" not in r.output

@@ -16,8 +16,9 @@ from roadseg_cli.adi_prep_main import main as adi_prep
 
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory) -> Path:
-    return write_fake_drive(tmp_path_factory.mktemp("raw"), FakeDriveConfig(n_frames=3, n_azimuth=600,
-                                                                             image_scale=0.25))
+    return write_fake_drive(
+        tmp_path_factory.mktemp("raw"), FakeDriveConfig(n_frames=3, n_azimuth=600, image_scale=0.25)
+    )
 
 
 def copy_drive(src: Path, dst_root: Path) -> Path:
@@ -44,8 +45,10 @@ def clean_error(res, *needles: str) -> None:
 # ---- 9: undecodable bytes in text inputs name the file and the byte offset ------------------------------------
 
 
-@pytest.mark.parametrize("which", ["oxts/data/0000000001.txt", "oxts/timestamps.txt", "../calib_velo_to_cam.txt",
-                                   "velodyne_points/timestamps.txt"])
+@pytest.mark.parametrize(
+    "which",
+    ["oxts/data/0000000001.txt", "oxts/timestamps.txt", "../calib_velo_to_cam.txt", "velodyne_points/timestamps.txt"],
+)
 def test_non_utf8_text_input_names_file_and_byte(drive, tmp_path, which):
     d = copy_drive(drive, tmp_path)
     path = (d / which).resolve()
@@ -62,13 +65,18 @@ def test_non_utf8_text_input_names_file_and_byte(drive, tmp_path, which):
 # ---- 14: numeric options are validated by click: a usage error, not a traceback -----------------------------
 
 
-@pytest.mark.parametrize("args", [["train", "--train", "x.h5", "--val", "x.h5", "--out", "r", "--workers", "-1"],
-                                  ["train", "--train", "x.h5", "--val", "x.h5", "--out", "r", "--lr", "nan"],
-                                  ["train", "--train", "x.h5", "--val", "x.h5", "--out", "r", "--lr", "-1e-4"],
-                                  ["train", "--train", "x.h5", "--val", "x.h5", "--out", "r", "--epochs", "0"],
-                                  ["eval", "--ckpt", "x.pt", "--data", "x.h5", "--batch-size", "0"],
-                                  ["eval", "--ckpt", "x.pt", "--data", "x.h5", "--batch-size", "-1"],
-                                  ["predict", "--ckpt", "x.pt", "--data", "x.h5", "--out", "o", "--batch-size", "0"]])
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["train", "--train", "x.h5", "--val", "x.h5", "--out", "r", "--workers", "-1"],
+        ["train", "--train", "x.h5", "--val", "x.h5", "--out", "r", "--lr", "nan"],
+        ["train", "--train", "x.h5", "--val", "x.h5", "--out", "r", "--lr", "-1e-4"],
+        ["train", "--train", "x.h5", "--val", "x.h5", "--out", "r", "--epochs", "0"],
+        ["eval", "--ckpt", "x.pt", "--data", "x.h5", "--batch-size", "0"],
+        ["eval", "--ckpt", "x.pt", "--data", "x.h5", "--batch-size", "-1"],
+        ["predict", "--ckpt", "x.pt", "--data", "x.h5", "--out", "o", "--batch-size", "0"],
+    ],
+)
 def test_bad_numbers_are_usage_errors(args):
     from roadseg_cli.roadseg_main import main as roadseg
 
@@ -77,8 +85,9 @@ def test_bad_numbers_are_usage_errors(args):
     assert "Invalid value" in res.output and "Traceback" not in res.output
 
 
-@pytest.mark.parametrize("opt,val", [("--adi-scale", "nan"), ("--adi-scale", "0"), ("--max-3d-dist", "-1"),
-                                     ("--max-3d-dist-rel", "inf")])
+@pytest.mark.parametrize(
+    "opt,val", [("--adi-scale", "nan"), ("--adi-scale", "0"), ("--max-3d-dist", "-1"), ("--max-3d-dist-rel", "inf")]
+)
 def test_bad_adi_numbers_are_usage_errors(drive, tmp_path, opt, val):
     res = run(adi_prep, "kitti", "--drive", drive, "--out", tmp_path / "c.h5", opt, val)
     assert res.exit_code == 2 and "Invalid value" in res.output, res.output
@@ -95,8 +104,9 @@ def test_empty_scan_stops_or_is_left_out_recorded_and_retried(drive, tmp_path):
     out = tmp_path / "c.h5"
     res = run(adi_prep, "kitti", "--drive", d, "--out", out, "--pose-source", "groundtruth", "--adi", "standard")
     clean_error(res, scan.name, "empty")
-    res = run(adi_prep, "kitti", "--drive", d, "--out", out, "--pose-source", "groundtruth", "--adi", "standard",
-              "--skip-bad")
+    res = run(
+        adi_prep, "kitti", "--drive", d, "--out", out, "--pose-source", "groundtruth", "--adi", "standard", "--skip-bad"
+    )
     assert res.exit_code == 0, res.output
     assert "1 left out" in res.output
     with h5py.File(out, "r") as f:
@@ -106,8 +116,9 @@ def test_empty_scan_stops_or_is_left_out_recorded_and_retried(drive, tmp_path):
     assert "left out by --skip-bad (1): 0000000001" in res.output
     # the input fixed, the same command retries the frame instead of calling the cache complete
     scan.write_bytes(good)
-    res = run(adi_prep, "kitti", "--drive", d, "--out", out, "--pose-source", "groundtruth", "--adi", "standard",
-              "--skip-bad")
+    res = run(
+        adi_prep, "kitti", "--drive", d, "--out", out, "--pose-source", "groundtruth", "--adi", "standard", "--skip-bad"
+    )
     assert res.exit_code == 0, res.output
     assert "tried again" in res.output and "nothing to do" not in res.output
     with h5py.File(out, "r") as f:
@@ -139,9 +150,29 @@ def test_train_refuses_a_cache_without_labels(drive, tmp_path):
         assert (f["label"][()] == 255).all()
     good = write_cache(tmp_path / "good.h5", toy_frames(2, 32, 64, seed=0))
     for train, val in ((raw, good), (good, raw)):
-        res = run(roadseg, "train", "--train", train, "--val", val, "--config", "paper-rgb-s", "--backbone",
-                  "hrnet_w18_small_v2", "--height", "32", "--width", "64", "--epochs", "1", "--out",
-                  tmp_path / f"run_{train.stem}", "--workers", "0", "--quiet")
+        res = run(
+            roadseg,
+            "train",
+            "--train",
+            train,
+            "--val",
+            val,
+            "--config",
+            "paper-rgb-s",
+            "--backbone",
+            "hrnet_w18_small_v2",
+            "--height",
+            "32",
+            "--width",
+            "64",
+            "--epochs",
+            "1",
+            "--out",
+            tmp_path / f"run_{train.stem}",
+            "--workers",
+            "0",
+            "--quiet",
+        )
         clean_error(res, str(raw), "no road labels")
         assert not (tmp_path / f"run_{train.stem}" / "best.pt").exists()
 
@@ -235,8 +266,20 @@ def test_kill_9_of_the_parent_takes_its_workers_down_and_the_rerun_resumes(tmp_p
 
     drive = write_fake_drive(tmp_path / "raw", FakeDriveConfig(n_frames=40, n_azimuth=1500, image_scale=0.5))
     out = tmp_path / "c.h5"
-    cmd = [sys.executable, "-m", "roadseg_cli.adi_prep_main", "kitti", "--drive", str(drive), "--out", str(out),
-           "--pose-source", "groundtruth", "--workers", "2"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "roadseg_cli.adi_prep_main",
+        "kitti",
+        "--drive",
+        str(drive),
+        "--out",
+        str(out),
+        "--pose-source",
+        "groundtruth",
+        "--workers",
+        "2",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     partial = tmp_path / "c.h5.partial"
     deadline = time.time() + 60
@@ -250,8 +293,9 @@ def test_kill_9_of_the_parent_takes_its_workers_down_and_the_rerun_resumes(tmp_p
             except OSError:
                 pass
     assert written >= 3, "the run did not get going"
-    children = [int(p) for p in subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True,
-                                               text=True).stdout.split()]
+    children = [
+        int(p) for p in subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+    ]
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     t0 = time.time()
@@ -283,8 +327,16 @@ def test_file_size_limit_stops_cleanly_and_the_rerun_resumes_to_the_same_cache(t
     import sys
 
     drive = write_fake_drive(tmp_path / "raw", FakeDriveConfig(n_frames=10, n_azimuth=1200, image_scale=0.5))
-    base = [sys.executable, "-m", "roadseg_cli.adi_prep_main", "kitti", "--drive", str(drive), "--pose-source",
-            "groundtruth"]
+    base = [
+        sys.executable,
+        "-m",
+        "roadseg_cli.adi_prep_main",
+        "kitti",
+        "--drive",
+        str(drive),
+        "--pose-source",
+        "groundtruth",
+    ]
     out = tmp_path / "c.h5"
     cmd = " ".join(base + ["--out", str(out)])
     res = subprocess.run(["bash", "-c", f"ulimit -f 6000; {cmd}"], capture_output=True, text=True, timeout=300)
@@ -296,8 +348,7 @@ def test_file_size_limit_stops_cleanly_and_the_rerun_resumes_to_the_same_cache(t
     clean = tmp_path / "clean.h5"
     assert subprocess.run(base + ["--out", str(clean)], capture_output=True, timeout=300).returncode == 0
     with h5py.File(out, "r") as a, h5py.File(clean, "r") as b:
-        for name in ("rgb", "adi", "adi_valid", "depth", "normals", "normals_valid", "label", "poses",
-                     "timestamps_ns"):
+        for name in ("rgb", "adi", "adi_valid", "depth", "normals", "normals_valid", "label", "poses", "timestamps_ns"):
             assert np.array_equal(a[name][()], b[name][()]), name
 
 
@@ -338,8 +389,11 @@ def lidar_checkpoint(tmp_path_factory):
     from roadseg_model.training.checkpoint import model_checkpoint, save_atomic
 
     cfg = get_config("paper-fusion-s", backbone="hrnet_w18_small_v2")
-    conf = {"model": cfg.to_dict(), "train": {"height": 32, "width": 64},
-            "adi_norm": AdiNorm((0.1,) * 3, (0.2,) * 3).to_dict()}
+    conf = {
+        "model": cfg.to_dict(),
+        "train": {"height": 32, "width": 64},
+        "adi_norm": AdiNorm((0.1,) * 3, (0.2,) * 3).to_dict(),
+    }
     torch.manual_seed(0)
     return save_atomic(model_checkpoint(build_model(cfg), conf), tmp_path_factory.mktemp("ck") / "m.pt")
 
@@ -359,13 +413,34 @@ def test_damaged_caches_are_clear_errors(drive, tmp_path, lidar_checkpoint, dama
                 f.attrs["params"] = "{not json"
             else:
                 del f[damage[3:]]
-    commands = (["eval", "--ckpt", lidar_checkpoint, "--data", cache],
-                ["predict", "--ckpt", lidar_checkpoint, "--data", cache, "--out", tmp_path / "p"],
-                ["train", "--train", cache, "--val", cache, "--config", "paper-fusion-s", "--backbone",
-                 "hrnet_w18_small_v2", "--height", "32", "--width", "64", "--epochs", "1", "--workers", "0",
-                 "--quiet", "--out", tmp_path / "run"])
+    commands = (
+        ["eval", "--ckpt", lidar_checkpoint, "--data", cache],
+        ["predict", "--ckpt", lidar_checkpoint, "--data", cache, "--out", tmp_path / "p"],
+        [
+            "train",
+            "--train",
+            cache,
+            "--val",
+            cache,
+            "--config",
+            "paper-fusion-s",
+            "--backbone",
+            "hrnet_w18_small_v2",
+            "--height",
+            "32",
+            "--width",
+            "64",
+            "--epochs",
+            "1",
+            "--workers",
+            "0",
+            "--quiet",
+            "--out",
+            tmp_path / "run",
+        ],
+    )
     # garbled params matter where the preprocessing is compared: training records the caches' contract
-    for args in (commands[2:] if damage == "garbled_params" else commands):
+    for args in commands[2:] if damage == "garbled_params" else commands:
         res = run(roadseg, *args)
         assert res.exit_code == 1, (damage, args[0], res.output, res.exception)
         assert "Traceback" not in res.output and str(cache) in res.output, (damage, args[0], res.output)
@@ -381,8 +456,28 @@ def test_a_second_training_run_in_the_same_folder_is_refused(tmp_path):
     good = write_cache(tmp_path / "good.h5", toy_frames(2, 32, 64, seed=0))
     run_dir = tmp_path / "run"
     with OutputLock(run_dir / "run"):
-        res = run(roadseg, "train", "--train", good, "--val", good, "--config", "paper-rgb-s", "--backbone",
-                  "hrnet_w18_small_v2", "--height", "32", "--width", "64", "--epochs", "1", "--workers", "0",
-                  "--quiet", "--out", run_dir)
+        res = run(
+            roadseg,
+            "train",
+            "--train",
+            good,
+            "--val",
+            good,
+            "--config",
+            "paper-rgb-s",
+            "--backbone",
+            "hrnet_w18_small_v2",
+            "--height",
+            "32",
+            "--width",
+            "64",
+            "--epochs",
+            "1",
+            "--workers",
+            "0",
+            "--quiet",
+            "--out",
+            run_dir,
+        )
         clean_error(res, "another run is writing it", f"pid {os.getpid()}")
     assert not (run_dir / "last.pt").exists()

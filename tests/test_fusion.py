@@ -17,9 +17,16 @@ def test_fuse_features_by_hand():
         fuse_features(f_rgb, f_lidar[:1], 0.7)
 
 
-@pytest.mark.parametrize("inputs,shared,names", [("rgb", False, ["rgb"]), ("lidar", False, ["lidar"]),
-                                                 ("rgb+lidar", False, ["rgb", "lidar"]),
-                                                 ("rgb+lidar", True, ["shared"]), ("rgb", True, ["rgb"])])
+@pytest.mark.parametrize(
+    "inputs,shared,names",
+    [
+        ("rgb", False, ["rgb"]),
+        ("lidar", False, ["lidar"]),
+        ("rgb+lidar", False, ["rgb", "lidar"]),
+        ("rgb+lidar", True, ["shared"]),
+        ("rgb", True, ["rgb"]),
+    ],
+)
 def test_backbones_per_input(inputs, shared, names):
     enc = FusedBackbone("hrnet_w18_small_v2", inputs=inputs, shared=shared)
     assert list(enc.backbones) == names

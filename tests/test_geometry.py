@@ -95,11 +95,15 @@ def test_start_of_drive_rule():
 
 def test_projection_by_hand():
     P = simple_P()
-    pts = np.array([[10.0, 1.0, -0.5, 0.3],   # cam (-1, 0.5, 10): u = 100*-0.1+50 = 40, v = 100*0.05+20 = 25
-                    [-5.0, 0.0, 0.0, 0.0],    # behind the camera
-                    [10.0, 10.0, 0.0, 0.0],   # u = -50: outside
-                    [0.05, 0.0, 0.0, 0.0]],   # 5 cm in front: below min_depth
-                   dtype=np.float32)
+    pts = np.array(
+        [
+            [10.0, 1.0, -0.5, 0.3],  # cam (-1, 0.5, 10): u = 100*-0.1+50 = 40, v = 100*0.05+20 = 25
+            [-5.0, 0.0, 0.0, 0.0],  # behind the camera
+            [10.0, 10.0, 0.0, 0.0],  # u = -50: outside
+            [0.05, 0.0, 0.0, 0.0],
+        ],  # 5 cm in front: below min_depth
+        dtype=np.float32,
+    )
     proj = project_to_image(pts, P, 40, 100)
     assert len(proj) == 1
     assert (proj.u[0], proj.v[0]) == (40, 25)
@@ -184,8 +188,9 @@ def test_projection_equals_a_plain_per_point_loop(layout):
     P = simple_P(f=40.0, cx=50.0, cy=20.0)
     proj = project_to_image(pts, P, 40, 100)
     ref = _project_loop(pts, P, 40, 100)
-    got = {(int(v), int(u)): (int(i), float(d)) for u, v, i, d in zip(proj.u, proj.v, proj.index, proj.depth,
-                                                                       strict=True)}
+    got = {
+        (int(v), int(u)): (int(i), float(d)) for u, v, i, d in zip(proj.u, proj.v, proj.index, proj.depth, strict=True)
+    }
     assert len(ref) > 300 and set(got) == set(ref)
     for pix, (i, d) in ref.items():
         # float32 vs float64: the winner may differ only between points at (nearly) the same depth

@@ -74,7 +74,7 @@ def test_fpm_softmax_is_over_tasks_per_channel_and_pixel():
         out = fpm(feats)
         concat = torch.cat([feats[t] for t in tasks], dim=1)
         logits = fpm.non_linear(concat)
-        chunks = [logits[:, k * c:(k + 1) * c] for k in range(3)]
+        chunks = [logits[:, k * c : (k + 1) * c] for k in range(3)]
         denom = sum(torch.exp(ch) for ch in chunks)
         weighted = torch.cat([torch.exp(chunks[k]) / denom * feats[t] for k, t in enumerate(tasks)], dim=1)
         shared = fpm.dimensionality_reduction(weighted)
@@ -95,8 +95,9 @@ def test_distillation_adds_gated_messages_from_the_other_aux_tasks():
             for a in ("S", "D", "N"):
                 if a != t:
                     blk = dist.self_attention[t][a]
-                    expected += (torch.sigmoid(F.conv2d(feats[a], blk.attention.weight, padding=1))
-                                 * F.conv2d(feats[a], blk.conv.weight, padding=1))
+                    expected += torch.sigmoid(F.conv2d(feats[a], blk.attention.weight, padding=1)) * F.conv2d(
+                        feats[a], blk.conv.weight, padding=1
+                    )
             torch.testing.assert_close(out[t], expected)
     assert set(out) == {"S", "D"}
 
@@ -104,7 +105,7 @@ def test_distillation_adds_gated_messages_from_the_other_aux_tasks():
 def test_aggregation_head_upsamples_concatenates_and_projects():
     torch.manual_seed(0)
     head = AggregationHead((2, 3, 4, 5), 3).eval()
-    feats = [torch.randn(1, c, 16 // 2 ** s, 32 // 2 ** s) for s, c in enumerate((2, 3, 4, 5))]
+    feats = [torch.randn(1, c, 16 // 2**s, 32 // 2**s) for s, c in enumerate((2, 3, 4, 5))]
     with torch.no_grad():
         y = head(feats)
         x = torch.cat([feats[0]] + [F.interpolate(f, size=(16, 32), mode="bilinear") for f in feats[1:]], dim=1)
@@ -122,7 +123,7 @@ def test_single_aux_task_degenerates_gracefully():
     assert sum(p.numel() for p in dec.distillation.parameters()) == 0
     feats = {"S": torch.randn(1, 18, 4, 4)}
     assert dec.distillation[0](feats)["S"] is feats["S"]  # identity: no other task to distil from
-    pyramid = [torch.randn(1, c, 8 // 2 ** s, 16 // 2 ** s) for s, c in enumerate(W18S)]
+    pyramid = [torch.randn(1, c, 8 // 2**s, 16 // 2**s) for s, c in enumerate(W18S)]
     out = dec.eval()(pyramid, out_size=(32, 64))
     assert out["final"]["S"].shape == (1, 2, 32, 64)
 
@@ -138,7 +139,7 @@ def test_initial_predictions_take_the_coarser_fpm_output():
     """Scale 2's initial prediction changes when only the scale-3 backbone feature changes (top-down path)."""
     torch.manual_seed(0)
     dec = MTINetDecoder(W18S, ("S", "D"), ("S", "D")).eval()
-    pyr = [torch.randn(1, c, 8 // 2 ** s, 16 // 2 ** s) for s, c in enumerate(W18S)]
+    pyr = [torch.randn(1, c, 8 // 2**s, 16 // 2**s) for s, c in enumerate(W18S)]
     pyr2 = [p.clone() for p in pyr]
     pyr2[3] = torch.randn_like(pyr[3])
     with torch.no_grad():

@@ -33,8 +33,10 @@ def _ecef(lat_deg: np.ndarray, lon_deg: np.ndarray, h: np.ndarray) -> np.ndarray
     a, e2 = 6378137.0, 0.0818191908425**2
     lat, lon = np.radians(lat_deg), np.radians(lon_deg)
     re = a / np.sqrt(1 - e2 * np.sin(lat) ** 2)
-    return np.stack([(re + h) * np.cos(lat) * np.cos(lon), (re + h) * np.cos(lat) * np.sin(lon),
-                     ((1 - e2) * re + h) * np.sin(lat)], axis=-1)
+    return np.stack(
+        [(re + h) * np.cos(lat) * np.cos(lon), (re + h) * np.cos(lat) * np.sin(lon), ((1 - e2) * re + h) * np.sin(lat)],
+        axis=-1,
+    )
 
 
 def test_distance_matches_ecef_chords_and_speed(raw_sample_drive: Path) -> None:

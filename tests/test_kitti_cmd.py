@@ -15,8 +15,7 @@ from roadseg_cli.adi_prep_main import main
 
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory) -> Path:
-    return write_fake_drive(tmp_path_factory.mktemp("raw"), FakeDriveConfig(n_frames=3, n_azimuth=800,
-                                                                             image_scale=0.5))
+    return write_fake_drive(tmp_path_factory.mktemp("raw"), FakeDriveConfig(n_frames=3, n_azimuth=800, image_scale=0.5))
 
 
 def run(*args: str):
@@ -47,8 +46,7 @@ def test_kitti_writes_a_cache_and_reports(drive, tmp_path):
 
 def test_kitti_oxts_pose_source_and_frames(drive, tmp_path):
     out = tmp_path / "o.h5"
-    res = run("kitti", "--drive", drive, "--out", out, "--pose-source", "oxts", "--frames", "1:3", "--adi",
-              "standard")
+    res = run("kitti", "--drive", drive, "--out", out, "--pose-source", "oxts", "--frames", "1:3", "--adi", "standard")
     assert res.exit_code == 0, res.output
     with h5py.File(out, "r") as f:
         assert [x.decode() for x in f["frame_ids"][()]] == ["0000000001", "0000000002"]
@@ -64,8 +62,7 @@ def test_kitti_bad_input_is_a_clear_error(drive, tmp_path):
     res = run("kitti", "--drive", drive, "--out", tmp_path / "x.h5", "--shard", "3/2")
     assert res.exit_code != 0 and "shard" in res.output
     # a frame range past the drive's end
-    res = run("kitti", "--drive", drive, "--out", tmp_path / "x.h5", "--frames", "5:9", "--pose-source",
-              "groundtruth")
+    res = run("kitti", "--drive", drive, "--out", tmp_path / "x.h5", "--frames", "5:9", "--pose-source", "groundtruth")
     assert res.exit_code != 0 and "no frames selected" in res.output
 
 
@@ -73,21 +70,33 @@ def test_kitti_compression_choice(drive, tmp_path):
     sizes = {}
     for comp in ("none", "gzip"):
         out = tmp_path / f"{comp}.h5"
-        res = run("kitti", "--drive", drive, "--out", out, "--pose-source", "groundtruth", "--compression", comp,
-                  "--frames", "0:1")
+        res = run(
+            "kitti",
+            "--drive",
+            drive,
+            "--out",
+            out,
+            "--pose-source",
+            "groundtruth",
+            "--compression",
+            comp,
+            "--frames",
+            "0:1",
+        )
         assert res.exit_code == 0, res.output
         with h5py.File(out, "r") as f:
             assert f["adi"].compression == (None if comp == "none" else "gzip")
             assert f["rgb"].compression == (None if comp == "none" else "gzip")  # raw only under lzf
-            assert f"\"compression\": \"{comp}\"" in f.attrs["params"]
+            assert f'"compression": "{comp}"' in f.attrs["params"]
         sizes[comp] = out.stat().st_size
     assert sizes["gzip"] < sizes["none"] / 3
 
 
 def test_kitti_plard_mode(drive, tmp_path):
     out = tmp_path / "p.h5"
-    res = run("kitti", "--drive", drive, "--out", out, "--pose-source", "groundtruth", "--adi", "plard",
-              "--frames", "0:1")
+    res = run(
+        "kitti", "--drive", drive, "--out", out, "--pose-source", "groundtruth", "--adi", "plard", "--frames", "0:1"
+    )
     assert res.exit_code == 0, res.output
     with h5py.File(out, "r") as f:
         adi = f["adi"][0].astype(np.float32)

@@ -60,9 +60,11 @@ def test_no_valid_pixels_gives_zero_loss_and_finite_gradients():
     logits = torch.randn(2, 2, 4, 4, requires_grad=True)
     pred_d = torch.randn(2, 1, 4, 4, requires_grad=True)
     pred_n = torch.randn(2, 3, 4, 4, requires_grad=True)
-    total = (segmentation_loss(logits, torch.full((2, 4, 4), 255))
-             + depth_loss(pred_d, torch.zeros(2, 1, 4, 4))
-             + normals_loss(pred_n, torch.zeros(2, 3, 4, 4), torch.zeros(2, 1, 4, 4, dtype=torch.bool)))
+    total = (
+        segmentation_loss(logits, torch.full((2, 4, 4), 255))
+        + depth_loss(pred_d, torch.zeros(2, 1, 4, 4))
+        + normals_loss(pred_n, torch.zeros(2, 3, 4, 4), torch.zeros(2, 1, 4, 4, dtype=torch.bool))
+    )
     assert total.item() == 0.0
     total.backward()
     for t in (logits, pred_d, pred_n):
@@ -88,9 +90,12 @@ def _constant_outputs(cfg, h: int, w: int, final: dict[str, float], initial: dic
             x[:, 2] = value  # normal along +z
         return x
 
-    return {"final": {t: const(t, final[t], h, w) for t in cfg.tasks},
-            "initial": {s: {a: const(a, initial[a], h // 2 ** (s + 2), w // 2 ** (s + 2)) for a in cfg.aux_tasks}
-                        for s in range(4)}}
+    return {
+        "final": {t: const(t, final[t], h, w) for t in cfg.tasks},
+        "initial": {
+            s: {a: const(a, initial[a], h // 2 ** (s + 2), w // 2 ** (s + 2)) for a in cfg.aux_tasks} for s in range(4)
+        },
+    }
 
 
 def test_compute_loss_weights_and_deep_supervision_by_hand():
@@ -102,8 +107,12 @@ def test_compute_loss_weights_and_deep_supervision_by_hand():
     depth[:, :, :, ::2] = 0
     normals = torch.zeros(1, 3, h, w)
     normals[:, 1] = 1.0  # target (0, 1, 0); predictions (0, 0, 1): L1 = 2 per pixel, 2/3 per component
-    targets = {"label": label, "depth": depth, "normals": normals,
-               "normals_valid": torch.ones(1, 1, h, w, dtype=torch.bool)}
+    targets = {
+        "label": label,
+        "depth": depth,
+        "normals": normals,
+        "normals_valid": torch.ones(1, 1, h, w, dtype=torch.bool),
+    }
     out = _constant_outputs(cfg, h, w, final={"S": 1.0, "D": 7.0}, initial={"S": 0.0, "D": 4.0, "N": 3.0})
     total, terms = compute_loss(out, targets, cfg)
     s_final = math.log(1 + math.exp(-1.0))  # road logit 1 vs 0, label road
@@ -117,7 +126,7 @@ def test_compute_loss_weights_and_deep_supervision_by_hand():
         assert terms[f"S_init{s}"].item() == pytest.approx(s_init, rel=1e-5)
         assert terms[f"D_init{s}"].item() == pytest.approx(d_init, rel=1e-5)
         assert terms[f"N_init{s}"].item() == pytest.approx(n_init, rel=1e-5)
-    expected = (1.0 * (s_final + 4 * s_init) + 0.8 * (d_final + 4 * d_init) + 0.1 * 4 * n_init)
+    expected = 1.0 * (s_final + 4 * s_init) + 0.8 * (d_final + 4 * d_init) + 0.1 * 4 * n_init
     assert total.item() == pytest.approx(expected, rel=1e-5)
     assert terms["total"].item() == pytest.approx(expected, rel=1e-5)
     assert not any(v.requires_grad for v in terms.values())
@@ -152,8 +161,10 @@ def test_random_predictions_at_ignored_and_invalid_pixels_do_not_change_compute_
     valid[:, :, :, 32:] = False
     targets = {"label": label, "depth": depth, "normals": torch.randn(1, 3, h, w), "normals_valid": valid}
     out = {"final": {t: torch.randn(1, c, h, w) for t, c in (("S", 2), ("D", 1))}, "initial": {}}
-    out["initial"] = {s: {a: torch.randn(1, c, h // 2 ** (s + 2), w // 2 ** (s + 2)) for a, c in
-                          (("S", 2), ("D", 1), ("N", 3))} for s in range(4)}
+    out["initial"] = {
+        s: {a: torch.randn(1, c, h // 2 ** (s + 2), w // 2 ** (s + 2)) for a, c in (("S", 2), ("D", 1), ("N", 3))}
+        for s in range(4)
+    }
     base, _ = compute_loss(out, targets, cfg)
     for t in ("S", "D"):
         out["final"][t][..., 32:] = torch.randn_like(out["final"][t][..., 32:]) * 100

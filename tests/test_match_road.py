@@ -32,8 +32,11 @@ from click.testing import CliRunner
 from roadseg_cli.adi_prep_main import main
 
 DATE = "2011_09_26"
-DRIVES = {"um": f"{DATE}/{DATE}_drive_9101_sync", "umm": f"{DATE}/{DATE}_drive_9102_sync",
-          "uu": f"{DATE}/{DATE}_drive_9103_sync"}
+DRIVES = {
+    "um": f"{DATE}/{DATE}_drive_9101_sync",
+    "umm": f"{DATE}/{DATE}_drive_9102_sync",
+    "uu": f"{DATE}/{DATE}_drive_9103_sync",
+}
 
 
 @pytest.fixture(scope="module")
@@ -118,7 +121,8 @@ def test_recovers_the_true_mapping_exactly(world: Path, truth: dict, tmp_path: P
     lines = out.read_text().splitlines()
     assert lines[-1] == "# summary: 15 road frames: 15 matched, 0 ambiguous, 0 unmatched"
     assert "# training um_000001: matched (score 1.0000): velodyne bytes identical; image pixels identical" in (
-        "\n".join(lines))
+        "\n".join(lines)
+    )
 
 
 @pytest.mark.parametrize("scans", [True, False], ids=["with-scans", "images-only"])
@@ -135,7 +139,8 @@ def test_recovers_the_mapping_after_re_encoding(world: Path, truth: dict, tmp_pa
             shutil.move(road / split / "velodyne", velodyne_root / split / "velodyne")
     found = _run(road, world, velodyne_root=velodyne_root)
     assert {k: (m.drive, m.frame) for k, m in found.items() if m.verdict == MATCHED} == truth, [
-        m.comment() for m in found.values() if m.verdict != MATCHED]
+        m.comment() for m in found.values() if m.verdict != MATCHED
+    ]
     if scans:
         assert all(m.candidates[0].scan == SCAN_CLOSE for m in found.values())
     jpeg = found[("testing", "um_000000")]  # first image in sorted order: the JPEG one
@@ -192,9 +197,10 @@ def test_decoys_give_no_confident_wrong_match(world: Path, truth: dict, tmp_path
     assert found[("training", "um_000002")].verdict == MATCHED
     twin = found[("training", "um_000001")]  # the decoy holds a byte copy of its raw frame
     assert twin.verdict == AMBIGUOUS and "too close" in twin.evidence
-    assert {(c.drive, c.frame) for c in twin.candidates} == {truth[("training", "um_000001")],
-                                                             (f"{DATE}/{DATE}_drive_9104_sync",
-                                                              truth[("training", "um_000001")][1] - 1)}
+    assert {(c.drive, c.frame) for c in twin.candidates} == {
+        truth[("training", "um_000001")],
+        (f"{DATE}/{DATE}_drive_9104_sync", truth[("training", "um_000001")][1] - 1),
+    }
     assert all(found[k].verdict == MATCHED for k in truth if k[1].startswith("umm_") or k[1].startswith("uu_"))
 
     road = _road_copy(world, tmp_path / "perturbed")
@@ -235,8 +241,10 @@ def test_real_road_samples_read_and_unmatched(road_sample_root: Path, kitti_samp
     assert found[("testing", "um_000000")].evidence == NO_CALIB_REASON
     assert "no calibration file" in found[("training", "um_000001")].evidence
     found = _run(road_sample_root, kitti_samples / "raw")
-    assert all(m.verdict == UNMATCHED and "no raw image_02 frame of 375x1242" in m.evidence and DATE in m.evidence
-               for m in found.values())
+    assert all(
+        m.verdict == UNMATCHED and "no raw image_02 frame of 375x1242" in m.evidence and DATE in m.evidence
+        for m in found.values()
+    )
 
 
 def test_cli_writes_a_mapping_that_road_accepts(world: Path, truth: dict, tmp_path: Path):
@@ -244,8 +252,20 @@ def test_cli_writes_a_mapping_that_road_accepts(world: Path, truth: dict, tmp_pa
     and bad input gives a one-line error naming the file instead of a traceback."""
     runner = CliRunner()
     out = tmp_path / "mapping.txt"
-    result = runner.invoke(main, ["match-road", "--road-root", str(world / "data_road"), "--raw-root", str(world),
-                                  "--out", str(out), "--workers", "1"])
+    result = runner.invoke(
+        main,
+        [
+            "match-road",
+            "--road-root",
+            str(world / "data_road"),
+            "--raw-root",
+            str(world),
+            "--out",
+            str(out),
+            "--workers",
+            "1",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert read_road_mapping(out) == truth
     assert "summary: 15 road frames: 15 matched, 0 ambiguous, 0 unmatched" in result.output
@@ -257,18 +277,28 @@ def test_cli_writes_a_mapping_that_road_accepts(world: Path, truth: dict, tmp_pa
     assert "ambiguous" in help_text and "unmatched" in help_text
 
     missing = tmp_path / "no_such_data_road"
-    result = runner.invoke(main, ["match-road", "--road-root", str(missing), "--raw-root", str(world),
-                                  "--out", str(out)])
+    result = runner.invoke(
+        main, ["match-road", "--road-root", str(missing), "--raw-root", str(world), "--out", str(out)]
+    )
     assert result.exit_code == 1 and isinstance(result.exception, SystemExit)
     assert f"Error: {missing}: road benchmark folder not found" in result.output
-    result = runner.invoke(main, ["match-road", "--road-root", str(world / "data_road"), "--raw-root",
-                                  str(tmp_path / "no_raw"), "--out", str(out)])
+    result = runner.invoke(
+        main,
+        [
+            "match-road",
+            "--road-root",
+            str(world / "data_road"),
+            "--raw-root",
+            str(tmp_path / "no_raw"),
+            "--out",
+            str(out),
+        ],
+    )
     assert result.exit_code == 1 and "no_raw: raw root folder not found" in result.output
     road = _road_copy(world, tmp_path / "bad")
     bad_calib = road / "training" / "calib" / "um_000001.txt"
     bad_calib.write_text("P2: 1 2 3\n")
-    result = runner.invoke(main, ["match-road", "--road-root", str(road), "--raw-root", str(world),
-                                  "--out", str(out)])
+    result = runner.invoke(main, ["match-road", "--road-root", str(road), "--raw-root", str(world), "--out", str(out)])
     assert result.exit_code == 1 and isinstance(result.exception, SystemExit)
     assert f"Error: {bad_calib}: missing calibration key" in result.output
 
@@ -308,12 +338,15 @@ def test_decision_rules():
     cfg = MatchConfig()
     assert decide("training", "um_000000", [_cand(1, SCAN_IDENTICAL), _cand(2, ncc=0.9999)], cfg).frame == 1
     assert decide("training", "um_000000", [_cand(1, ncc=1.0, same=True), _cand(2, ncc=0.999)], cfg).frame == 1
-    assert decide("training", "um_000000", [_cand(1, ncc=1.0, same=True), _cand(2, ncc=0.99999)],
-                  cfg).verdict == AMBIGUOUS  # e.g. a decoy brightened by a few levels: NCC cannot tell
+    assert (
+        decide("training", "um_000000", [_cand(1, ncc=1.0, same=True), _cand(2, ncc=0.99999)], cfg).verdict == AMBIGUOUS
+    )  # e.g. a decoy brightened by a few levels: NCC cannot tell
     assert decide("training", "um_000000", [_cand(1, ncc=0.997), _cand(2, ncc=0.95)], cfg).verdict == MATCHED
     assert decide("training", "um_000000", [_cand(1, ncc=0.997), _cand(2, ncc=0.995)], cfg).verdict == AMBIGUOUS
     assert decide("training", "um_000000", [_cand(1, ncc=0.97)], cfg).verdict == UNMATCHED
     assert decide("training", "um_000000", [_cand(1, SCAN_CLOSE, ncc=0.5)], cfg).verdict == AMBIGUOUS
-    assert decide("training", "um_000000", [_cand(1, SCAN_CLOSE), _cand(2, SCAN_CLOSE, ncc=0.9901)],
-                  cfg).verdict == AMBIGUOUS
+    assert (
+        decide("training", "um_000000", [_cand(1, SCAN_CLOSE), _cand(2, SCAN_CLOSE, ncc=0.9901)], cfg).verdict
+        == AMBIGUOUS
+    )
     assert decide("training", "um_000000", [], cfg, "why").evidence == "why"

@@ -80,8 +80,11 @@ def test_per_category_and_overall():
     # um: road 100, non-road 50 -> MaxF 100 at 51/255.  uu: road 40, non-road 90.
     # overall pooled: positives {100, 40}, negatives {50, 90}: k<=40: TP2 FP2 F=2/3; 41..50: TP1 FP2 P=1/3 R=1/2
     # F=.4; 51..90: TP1 FP1 F=.5; 91..100: TP1 FP0 P=1 R=.5 F=2/3.  MaxF = 66.67 at k = 0 (first max).
-    res = evaluate_road([np.array([[100, 50]], np.uint8), np.array([[40, 90]], np.uint8)],
-                        [np.array([[1, 0]], np.uint8), np.array([[1, 0]], np.uint8)], ["um", "uu"])
+    res = evaluate_road(
+        [np.array([[100, 50]], np.uint8), np.array([[40, 90]], np.uint8)],
+        [np.array([[1, 0]], np.uint8), np.array([[1, 0]], np.uint8)],
+        ["um", "uu"],
+    )
     assert set(res) == {"overall", "um", "uu"}  # umm has no frames: left out
     assert res["um"]["MaxF"] == pytest.approx(100.0, abs=1e-6)
     assert res["um"]["threshold"] == pytest.approx(51 / 255)
@@ -162,9 +165,9 @@ def _devkit_eval_exp(gt_bin, prob_u8, valid):
     thres = np.array(range(0, 256)) / 255.0
     thres_inf = np.concatenate(([-np.inf], thres, [np.inf]))
     fn_hist = np.histogram(prob[gt_bin & valid], bins=thres_inf)[0]
-    fn = np.cumsum(fn_hist)[0:len(thres)]
+    fn = np.cumsum(fn_hist)[0 : len(thres)]
     fp_hist = np.histogram(prob[~gt_bin & valid], bins=thres_inf)[0]
-    fp = np.flipud(np.cumsum(np.flipud(fp_hist)))[1:1 + len(thres)]
+    fp = np.flipud(np.cumsum(np.flipud(fp_hist)))[1 : 1 + len(thres)]
     return fn, fp, int((gt_bin & valid).sum()), int((~gt_bin & valid).sum())
 
 

@@ -182,8 +182,13 @@ def test_gradients_reach_both_backbones_and_every_head_and_one_step_reduces_the_
     no_grad = [n for n, p in model.named_parameters() if p.grad is None or not torch.any(p.grad != 0)]
     assert no_grad == []
     names = [n for n, _ in model.named_parameters()]
-    for part in ("encoder.backbones.rgb.", "encoder.backbones.lidar.", "decoder.heads.S.", "decoder.heads.D.",
-                 "decoder.initial.0.predictors.N."):
+    for part in (
+        "encoder.backbones.rgb.",
+        "encoder.backbones.lidar.",
+        "decoder.heads.S.",
+        "decoder.heads.D.",
+        "decoder.initial.0.predictors.N.",
+    ):
         assert any(n.startswith(part) for n in names), part
     torch.optim.SGD(model.parameters(), lr=1e-5).step()
     with torch.no_grad():  # train mode: BatchNorm uses the batch statistics, as during training

@@ -8,8 +8,14 @@ from roadseg_cli.benchmarks.models import bench_models
 
 def test_bench_models_reports_a_median_per_configuration():
     threads = torch.get_num_threads()
-    result = bench_models(["paper-rgb-s", "paper-fusion-sd-n"], height=32, width=64, quick=True,
-                          backbone="hrnet_w18_small_v2", threads=[1])
+    result = bench_models(
+        ["paper-rgb-s", "paper-fusion-sd-n"],
+        height=32,
+        width=64,
+        quick=True,
+        backbone="hrnet_w18_small_v2",
+        threads=[1],
+    )
     assert set(result["models"]) == {"paper-rgb-s", "paper-fusion-sd-n"}
     assert all(v > 0 for v in result["models"].values())
     detail = result["details"]["paper-fusion-sd-n"]

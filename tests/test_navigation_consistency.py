@@ -24,8 +24,14 @@ def _z(sol, d) -> np.ndarray:
 @pytest.fixture(scope="module")
 def gm_drive():
     # OXTS position error: Gauss-Markov, 3 cm per horizontal axis (4.2 cm 2-D RMS reported), 30 s, no white part
-    cfg = SimConfig(duration_s=240, accel_noise_sd=_ACC_SD, gyro_noise_sd=_GYR_SD, pos_gm_sigma=0.03,
-                    pos_gm_time_s=30.0, pos_accuracy=0.03 * math.sqrt(2.0))
+    cfg = SimConfig(
+        duration_s=240,
+        accel_noise_sd=_ACC_SD,
+        gyro_noise_sd=_GYR_SD,
+        pos_gm_sigma=0.03,
+        pos_gm_time_s=30.0,
+        pos_accuracy=0.03 * math.sqrt(2.0),
+    )
     return [simulate_drive(cfg, seed=s) for s in (11, 12, 13)]
 
 
@@ -64,8 +70,9 @@ def test_ins_starts_at_the_oxts_position_so_only_white_noise_separates_them(gm_d
 def test_gauss_markov_block_of_F_and_its_stationary_noise():
     """F[e_p] = -I / T_c and Q = 2 sigma^2 / T_c tau keep the variance at sigma^2 (reference.md §3 -I/tau blocks)."""
     cfg = NavConfig(pos_wander_psd=None)
-    F = error_state_F(math.radians(49.0), 115.0, np.zeros(3), np.eye(3), np.array([0, 0, -9.8]),
-                      tau_meas=cfg.pos_corr_time_s)
+    F = error_state_F(
+        math.radians(49.0), 115.0, np.zeros(3), np.eye(3), np.array([0, 0, -9.8]), tau_meas=cfg.pos_corr_time_s
+    )
     np.testing.assert_allclose(F[0][GM, GM], -np.eye(3) / cfg.pos_corr_time_s)
     assert not F[0][GM, :15].any() and not F[0][:15, GM].any()
     tau = 0.01
@@ -93,8 +100,14 @@ def test_wander_psd_model_keeps_the_accuracy_as_stationary_sd():
 
 
 def test_per_epoch_noise_in_discretize_equals_constant_rows():
-    F = error_state_F(np.full(4, math.radians(49.0)), np.full(4, 115.0), np.tile([5.0, 1.0, 0.0], (4, 1)),
-                      np.tile(np.eye(3), (4, 1, 1)), np.tile([0.1, 0, -9.8], (4, 1)), tau_meas=30.0)
+    F = error_state_F(
+        np.full(4, math.radians(49.0)),
+        np.full(4, 115.0),
+        np.tile([5.0, 1.0, 0.0], (4, 1)),
+        np.tile(np.eye(3), (4, 1, 1)),
+        np.tile([0.1, 0, -9.8], (4, 1)),
+        tau_meas=30.0,
+    )
     cfg = NavConfig(pos_wander_psd=None)
     q = np.concatenate([cfg.sensor_psd(), cfg.pos_error_psd(0.02)])
     _, Qc = discretize(F, np.full(4, 0.01), q)
@@ -111,8 +124,15 @@ def test_persistent_oxts_step_is_taken_into_its_error_states():
     """A 2 m north step of the OXTS solution that stays: rejected for step_confirm_s, then recognised as a step
     of the OXTS error (reported): the solution does not jump with it, and afterwards moves towards the OXTS only as
     the Gauss-Markov model's mean reversion says, by 2 m x (1 - exp(-dt / T_c))."""
-    cfg_sim = SimConfig(duration_s=60, accel_noise_sd=_ACC_SD, gyro_noise_sd=_GYR_SD, pos_gm_sigma=0.01,
-                        pos_gm_time_s=30.0, pos_accuracy=0.02, jumps=[(20.0, 1e9, 2.0)])
+    cfg_sim = SimConfig(
+        duration_s=60,
+        accel_noise_sd=_ACC_SD,
+        gyro_noise_sd=_GYR_SD,
+        pos_gm_sigma=0.01,
+        pos_gm_time_s=30.0,
+        pos_accuracy=0.02,
+        jumps=[(20.0, 1e9, 2.0)],
+    )
     d = simulate_drive(cfg_sim, seed=4)
     cfg = NavConfig()
     run = run_filter(d.t, d.records, cfg)
@@ -145,8 +165,9 @@ def test_attitude_aiding_carries_oxts_attitude_error_states():
     H = np.zeros((3, DIM_X_ATT))
     H[:, ATT] = np.eye(3)
     H[:, GA] = -np.eye(3)
-    np.testing.assert_allclose(H @ run.P_post[0] @ H.T, np.diag(np.asarray(cfg.att_white_sigma_rad) ** 2),
-                               rtol=1e-12, atol=1e-20)
+    np.testing.assert_allclose(
+        H @ run.P_post[0] @ H.T, np.diag(np.asarray(cfg.att_white_sigma_rad) ** 2), rtol=1e-12, atol=1e-20
+    )
     np.testing.assert_allclose(np.diag(run.P_post[0][GA, GA]), np.asarray(cfg.att_sigma_rad) ** 2, rtol=1e-12)
     assert run_filter(d.t, d.records, cfg).P_post.shape[1] == 18  # 100 Hz: no attitude aiding, 18 states
     sol = smoother_solution(run)

@@ -63,12 +63,16 @@ def test_transport_rate_from_latitude_and_longitude_rates():
     R_N, R_E = earth.radii_of_curvature(L)
     # moving east: lambda_dot = vE / ((R_E + h) cos L); the frame turns at lambda_dot (cos L, 0, -sin L)
     lam_dot = 10.0 / ((R_E + h) * math.cos(L))
-    np.testing.assert_allclose(earth.transport_rate_ned(L, h, np.array([0.0, 10.0, 0.0])),
-                               lam_dot * np.array([math.cos(L), 0.0, -math.sin(L)]), rtol=1e-12)
+    np.testing.assert_allclose(
+        earth.transport_rate_ned(L, h, np.array([0.0, 10.0, 0.0])),
+        lam_dot * np.array([math.cos(L), 0.0, -math.sin(L)]),
+        rtol=1e-12,
+    )
     # moving north: L_dot = vN / (R_N + h); the frame turns about -east
     L_dot = 10.0 / (R_N + h)
-    np.testing.assert_allclose(earth.transport_rate_ned(L, h, np.array([10.0, 0.0, 0.0])),
-                               [0.0, -L_dot, 0.0], atol=1e-20)
+    np.testing.assert_allclose(
+        earth.transport_rate_ned(L, h, np.array([10.0, 0.0, 0.0])), [0.0, -L_dot, 0.0], atol=1e-20
+    )
 
 
 def test_skew_is_the_cross_product():

@@ -26,8 +26,15 @@ def _pos_err_m(sol_pos: np.ndarray, true_pos: np.ndarray) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def biased_drive():
-    cfg = SimConfig(duration_s=120, accel_bias=(0.05, -0.04, 0.03), gyro_bias=(2e-4, -3e-4, 4e-4),
-                    accel_noise_sd=0.005, gyro_noise_sd=5e-5, pos_white_sigma=0.02, pos_accuracy=0.02)
+    cfg = SimConfig(
+        duration_s=120,
+        accel_bias=(0.05, -0.04, 0.03),
+        gyro_bias=(2e-4, -3e-4, 4e-4),
+        accel_noise_sd=0.005,
+        gyro_noise_sd=5e-5,
+        pos_white_sigma=0.02,
+        pos_accuracy=0.02,
+    )
     return simulate_drive(cfg, seed=3)
 
 
@@ -59,8 +66,9 @@ def test_open_loop_also_estimates_the_biases(biased_drive):
 
 def test_open_loop_smoother_matches_filterpy_rts_smoother():
     """Our RTS over stored (x, P, Phi, Q) against filterpy.kalman.rts_smoother on an open-loop run."""
-    d = simulate_drive(SimConfig(duration_s=5, accel_bias=(0.02, 0, 0), accel_noise_sd=0.01,
-                                 pos_white_sigma=0.02), seed=5)
+    d = simulate_drive(
+        SimConfig(duration_s=5, accel_bias=(0.02, 0, 0), accel_noise_sd=0.01, pos_white_sigma=0.02), seed=5
+    )
     run = run_filter(d.t, d.records, NavConfig(loop="open"))
     ours = smoother_solution(run)
     # filterpy 2.0.0's rts_smoother uses Fs[k], Qs[k] for the step k -> k+1 (read its source; reference.md §3
@@ -80,16 +88,30 @@ def test_open_loop_smoother_matches_filterpy_rts_smoother():
 
 
 def test_closed_and_open_loop_smoothers_agree():
-    d = simulate_drive(SimConfig(duration_s=30, accel_bias=(0.02, 0.01, 0), gyro_bias=(0, 0, 1e-4),
-                                 accel_noise_sd=0.005, pos_white_sigma=0.02), seed=6)
+    d = simulate_drive(
+        SimConfig(
+            duration_s=30,
+            accel_bias=(0.02, 0.01, 0),
+            gyro_bias=(0, 0, 1e-4),
+            accel_noise_sd=0.005,
+            pos_white_sigma=0.02,
+        ),
+        seed=6,
+    )
     a = smoother_solution(run_filter(d.t, d.records, NavConfig(loop="open")))
     b = smoother_solution(run_filter(d.t, d.records, NavConfig(loop="closed")))
     assert np.abs(_pos_err_m(a.pos, b.pos)).max() < 0.01
 
 
 def test_position_jump_is_rejected_and_reported():
-    cfg = SimConfig(duration_s=40, accel_noise_sd=0.005, gyro_noise_sd=5e-5, pos_white_sigma=0.02,
-                    pos_accuracy=0.02, jumps=[(20.0, 21.0, 3.0)])
+    cfg = SimConfig(
+        duration_s=40,
+        accel_noise_sd=0.005,
+        gyro_noise_sd=5e-5,
+        pos_white_sigma=0.02,
+        pos_accuracy=0.02,
+        jumps=[(20.0, 21.0, 3.0)],
+    )
     d = simulate_drive(cfg, seed=2)
     run = run_filter(d.t, d.records, NavConfig())
     rej_t = np.array([r.t for r in run.rejected])
@@ -237,21 +259,34 @@ def test_vectorised_smoother_equals_the_per_epoch_reference():
     """rts_smooth (batched between updates) vs rts_smooth_reference on a closed-loop run with a hole and a jump."""
     from adi_prep.navigation.filter import rts_smooth, rts_smooth_reference
 
-    d = simulate_drive(SimConfig(duration_s=10, accel_bias=(0.02, 0, 0), accel_noise_sd=0.01, pos_white_sigma=0.02,
-                                 jumps=[(5.0, 5.5, 3.0)]), seed=5)
+    d = simulate_drive(
+        SimConfig(
+            duration_s=10, accel_bias=(0.02, 0, 0), accel_noise_sd=0.01, pos_white_sigma=0.02, jumps=[(5.0, 5.5, 3.0)]
+        ),
+        seed=5,
+    )
     keep = np.ones(len(d.t), dtype=bool)
     keep[300:350] = False
     for loop in ("closed", "open"):
         run = run_filter(d.t[keep], d.records[keep], NavConfig(loop=loop))
         assert run.rejected and (run.epochs.record < 0).any()
-        xs, Ps = rts_smooth(run.x_post, run.P_post, run.Phi, run.x_prior, run.updates, run.P_prior_updates,
-                            run.corrections)
+        xs, Ps = rts_smooth(
+            run.x_post, run.P_post, run.Phi, run.x_prior, run.updates, run.P_prior_updates, run.corrections
+        )
         xr, Pr = rts_smooth_reference(run.x_post, run.P_post, run.Phi, run.Q, run.x_prior, run.corrections)
         np.testing.assert_allclose(xs, xr, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(Ps, Pr, rtol=1e-9, atol=1e-15)
         some = np.array([3, 200, len(xs) - 2])
-        _, Pc = rts_smooth(run.x_post, run.P_post, run.Phi, run.x_prior, run.updates, run.P_prior_updates,
-                           run.corrections, cov_epochs=some)
+        _, Pc = rts_smooth(
+            run.x_post,
+            run.P_post,
+            run.Phi,
+            run.x_prior,
+            run.updates,
+            run.P_prior_updates,
+            run.corrections,
+            cov_epochs=some,
+        )
         np.testing.assert_allclose(Pc[some], Pr[some], rtol=1e-9, atol=1e-15)
 
 
@@ -273,6 +308,7 @@ def test_attitude_aiding_only_for_point_sampled_records():
     d = simulate_drive(SimConfig(duration_s=10, accel_noise_sd=0.005, pos_white_sigma=0.02), seed=9)
     sync = np.arange(0, len(d.t), 10)
     run10 = run_filter(d.t[sync], d.records[sync], NavConfig())
+
     def kinds(run):
         return [i.kind for i in run.innovations if i.record == run.innovations[0].record]
 

@@ -22,8 +22,13 @@ from scipy.optimize import brentq
 
 def test_fast_mechanization_equals_reference_epoch_function():
     rng = np.random.default_rng(0)
-    s0 = NavState(math.radians(49.0), math.radians(8.4), 116.0, np.array([10.0, 3.0, 0.1]),
-                  C_b_n_from_kitti_euler(0.03, 0.01, -2.6))
+    s0 = NavState(
+        math.radians(49.0),
+        math.radians(8.4),
+        116.0,
+        np.array([10.0, 3.0, 0.1]),
+        C_b_n_from_kitti_euler(0.03, 0.01, -2.6),
+    )
     n = 300
     tau = rng.uniform(0.005, 0.02, n)
     f = rng.normal(0, 1, (n, 3)) + [0, 0, -9.8]
@@ -48,8 +53,9 @@ def test_stationary_imu_at_49N_stays_put_for_a_minute():
     C = C_b_n_from_kitti_euler(0.02, -0.01, 0.7)
     f, w = _stationary_inputs(L, h, C)
     n = 6000
-    pos, vel, att = mechanize(NavState(L, lam, h, np.zeros(3), C), np.full(n, 0.01), np.tile(f, (n, 1)),
-                              np.tile(w, (n, 1)))
+    pos, vel, att = mechanize(
+        NavState(L, lam, h, np.zeros(3), C), np.full(n, 0.01), np.tile(f, (n, 1)), np.tile(w, (n, 1))
+    )
     err_m = (pos[-1] - pos[0]) * position_scale(L, h)
     assert np.linalg.norm(err_m) < 0.01  # a metre would be a bug; exact inputs keep it at the mm level
     assert np.abs(vel).max() < 1e-3
@@ -64,8 +70,7 @@ def test_stationary_without_earth_rate_drifts_visibly():
     C = C_b_n_from_kitti_euler(0.0, 0.0, 0.0)
     f, _ = _stationary_inputs(L, h, C)
     n = 6000
-    pos, _, _ = mechanize(NavState(L, lam, h, np.zeros(3), C), np.full(n, 0.01), np.tile(f, (n, 1)),
-                          np.zeros((n, 3)))
+    pos, _, _ = mechanize(NavState(L, lam, h, np.zeros(3), C), np.full(n, 0.01), np.tile(f, (n, 1)), np.zeros((n, 3)))
     assert np.linalg.norm((pos[-1] - pos[0]) * position_scale(L, h)) > 1.0
 
 
@@ -80,8 +85,9 @@ def test_straight_run_north_matches_the_meridian_arc():
         return quad(lambda x: radii_of_curvature(x)[0], L0, L)[0]
 
     # latitude along the run from dL/dt = v / R_N(L) (an independent ODE solution)
-    ode = solve_ivp(lambda t, y: [v / radii_of_curvature(y[0])[0]], (0.0, T), [L0], dense_output=True,
-                    rtol=1e-12, atol=1e-15)
+    ode = solve_ivp(
+        lambda t, y: [v / radii_of_curvature(y[0])[0]], (0.0, T), [L0], dense_output=True, rtol=1e-12, atol=1e-15
+    )
     L_of_t = ode.sol(t_mid)[0]
     C = C_b_n_from_kitti_euler(0.0, 0.0, math.pi / 2)  # facing north: C = I
     v_n = np.array([v, 0.0, 0.0])
@@ -131,8 +137,7 @@ def test_constant_rate_turn_closes_the_circle():
         f[k] = Cz.T @ (an - gravity_ned(Lm[k], h0) + np.cross(wen + 2 * wie, vn))
         w[k] = Cz.T @ (wie + wen) + np.array([0.0, 0.0, omega])
     _, L0a, lam0a = truth(np.array([0.0]))
-    s0 = NavState(float(L0a[0]), float(lam0a[0]), h0, v * np.array([math.cos(psi0), math.sin(psi0), 0.0]),
-                  rot_z(psi0))
+    s0 = NavState(float(L0a[0]), float(lam0a[0]), h0, v * np.array([math.cos(psi0), math.sin(psi0), 0.0]), rot_z(psi0))
     pos, vel, att = mechanize(s0, np.full(n, tau), f, w)
     quarter = n // 4
     _, Lq, lamq = truth(np.array([quarter * tau]))

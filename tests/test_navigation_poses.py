@@ -26,8 +26,13 @@ def _pose(R: np.ndarray, t) -> np.ndarray:
 
 
 def test_relative_velo_transform_maps_a_static_point_between_scans():
-    T_w = np.stack([_pose(rot_z(0.0), [0, 0, 0]), _pose(rot_z(0.1), [1.0, 0.2, 0.0]),
-                    _pose(rot_z(0.25) @ rot_x(0.02), [2.1, 0.5, 0.05])])
+    T_w = np.stack(
+        [
+            _pose(rot_z(0.0), [0, 0, 0]),
+            _pose(rot_z(0.1), [1.0, 0.2, 0.0]),
+            _pose(rot_z(0.25) @ rot_x(0.02), [2.1, 0.5, 0.05]),
+        ]
+    )
     T_velo_imu = _pose(rot_z(0.01), [-0.81, 0.32, -0.80])
     rel = relative_velo_transforms(T_w, T_velo_imu, lags=(1, 2))
     assert np.isnan(rel[1][0]).all() and np.isnan(rel[2][:2]).all()
@@ -68,24 +73,41 @@ def test_relative_pose_errors_of_a_known_perturbation():
 
 @pytest.fixture(scope="module")
 def sim():
-    cfg = SimConfig(duration_s=30, accel_bias=(0.02, -0.01, 0.01), gyro_bias=(5e-5, -5e-5, 1e-4),
-                    accel_noise_sd=0.005, gyro_noise_sd=5e-5, pos_gm_sigma=0.05, pos_gm_time_s=5.0,
-                    pos_white_sigma=0.01, pos_accuracy=0.05)
+    cfg = SimConfig(
+        duration_s=30,
+        accel_bias=(0.02, -0.01, 0.01),
+        gyro_bias=(5e-5, -5e-5, 1e-4),
+        accel_noise_sd=0.005,
+        gyro_noise_sd=5e-5,
+        pos_gm_sigma=0.05,
+        pos_gm_time_s=5.0,
+        pos_white_sigma=0.01,
+        pos_accuracy=0.05,
+    )
     d = simulate_drive(cfg, seed=11)
     scans = np.arange(5, len(d.t) - 5, 10)  # 10 Hz scans, slightly inside the OXTS span
     t_scans = d.t[scans] + 0.003  # a scan clock 3 ms off the OXTS stamps
     lat, lon = np.degrees(np.interp(t_scans, d.t, d.pos[:, 0])), np.degrees(np.interp(t_scans, d.t, d.pos[:, 1]))
     alt = np.interp(t_scans, d.t, d.pos[:, 2])
-    T_all = T_world_imu_from_geodetic(np.degrees(d.pos[:, 0]), np.degrees(d.pos[:, 1]), d.pos[:, 2],
-                                      C_enu_flu_from_C_b_n(d.C_b_n), lat[0], lon[0], alt[0])
+    T_all = T_world_imu_from_geodetic(
+        np.degrees(d.pos[:, 0]),
+        np.degrees(d.pos[:, 1]),
+        d.pos[:, 2],
+        C_enu_flu_from_C_b_n(d.C_b_n),
+        lat[0],
+        lon[0],
+        alt[0],
+    )
     truth = interpolate_poses(d.t, T_all, t_scans)
     return d, scans, t_scans, truth
 
 
 def test_smoother_beats_filter_beats_oxts_on_relative_poses(sim):
     d, scans, t_scans, truth = sim
-    res = {s: estimate_scan_poses(d.t, d.records, t_scans, s, NavConfig(), scan_records=d.records[scans])
-           for s in ("oxts", "filter", "smoother")}
+    res = {
+        s: estimate_scan_poses(d.t, d.records, t_scans, s, NavConfig(), scan_records=d.records[scans])
+        for s in ("oxts", "filter", "smoother")
+    }
     st = {s: rpe_stats(r.T_world_imu, truth) for s, r in res.items()}
     for k in ("t1_trans_rms_cm", "t2_trans_rms_cm"):
         assert st["smoother"][k] < st["filter"][k] < st["oxts"][k]

@@ -18,9 +18,15 @@ ARCHIVE = Path(__file__).resolve().parents[1].parent / "shared" / "kitti_oxts_re
 # moving urban drives, a standstill campus drive, standstill drives whose OXTS heading jitters (the worst
 # attitude departure and NIS of the fleet before the per-drive adaptation) and a drive with a real OXTS glide of
 # 2.6 m at standstill (RTK fix acquired)
-DRIVES = ["2011_09_30_drive_0016_sync", "2011_10_03_drive_0047_sync", "2011_09_28_drive_0001_sync",
-          "2011_09_28_drive_0138_sync", "2011_09_28_drive_0220_sync", "2011_09_28_drive_0039_sync",
-          "2011_09_28_drive_0016_sync"]
+DRIVES = [
+    "2011_09_30_drive_0016_sync",
+    "2011_10_03_drive_0047_sync",
+    "2011_09_28_drive_0001_sync",
+    "2011_09_28_drive_0138_sync",
+    "2011_09_28_drive_0220_sync",
+    "2011_09_28_drive_0039_sync",
+    "2011_09_28_drive_0016_sync",
+]
 
 
 @pytest.fixture(scope="module")

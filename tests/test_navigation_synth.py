@@ -56,8 +56,9 @@ def test_oxts_jumps_are_rejected_and_do_not_reach_the_relative_poses(layout):
 def test_irregular_synthetic_timestamps_holes_and_repeats(layout):
     from adi_prep.synth.motion import TimingModel
 
-    cfg = MotionConfig(imu_grade="oxts", timing=TimingModel(hole_rate_hz=0.1, hole_len_samples=(10, 30),
-                                                            repeat_rate_hz=0.5))
+    cfg = MotionConfig(
+        imu_grade="oxts", timing=TimingModel(hole_rate_hz=0.1, hole_len_samples=(10, 30), repeat_rate_hz=0.5)
+    )
     m = simulate_motion(layout, 300, 4, cfg)
     t0 = int(m.times_100hz_ns[0])
     t = (m.times_100hz_ns - t0) * 1e-9
@@ -100,8 +101,10 @@ def test_ten_hz_synced_records_alias_like_the_real_ones_and_the_smoother_still_w
     smo = poses_from_run(run, t_scans, "smoother")
     fil = poses_from_run(run, t_scans, "filter")
     oxts = estimate_scan_poses(t_ox, m.oxts_scan, t_scans, "oxts", scan_records=m.oxts_scan)
-    errs = {k: relative_pose_errors(p.T_world_imu, m.T_world_imu_scan, 1) for k, p in
-            (("oxts", oxts), ("filter", fil), ("smoother", smo))}
+    errs = {
+        k: relative_pose_errors(p.T_world_imu, m.T_world_imu_scan, 1)
+        for k, p in (("oxts", oxts), ("filter", fil), ("smoother", smo))
+    }
     rms = {k: (float(np.sqrt(np.mean(t**2))), float(np.sqrt(np.mean(r**2)))) for k, (t, r) in errs.items()}
     assert rms["smoother"][0] < rms["filter"][0] < rms["oxts"][0], rms
     assert rms["smoother"][1] <= 1.1 * rms["oxts"][1], rms

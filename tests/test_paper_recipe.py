@@ -22,14 +22,39 @@ def test_make_paper_runs_on_the_synthetic_root(tmp_path):
     if not (ROOT / ".venv" / ".installed").exists():
         pytest.skip("make paper needs the project's .venv (make install)")
     kitti = tmp_path / "kitti"
-    subprocess.run([sys.executable, "-m", "roadseg_cli.adi_prep_main", "synth", "--out", str(kitti), "--frames",
-                    "20", "--size", "small", "--road", "--road-frames", "3", "--road-test-frames", "1"],
-                   check=True, capture_output=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "roadseg_cli.adi_prep_main",
+            "synth",
+            "--out",
+            str(kitti),
+            "--frames",
+            "20",
+            "--size",
+            "small",
+            "--road",
+            "--road-frames",
+            "3",
+            "--road-test-frames",
+            "1",
+        ],
+        check=True,
+        capture_output=True,
+    )
     out = tmp_path / "paper"
-    args = ("--backbone hrnet_w18_small_v2 --epochs 1 --height 64 --width 192 --batch-size 2 --workers 0 "
-            "--max-steps-per-epoch 1 --device cpu")
-    res = subprocess.run(["make", "-s", "paper", f"KITTI={kitti}", f"PAPER_OUT={out}", f"PAPER_ARGS={args}"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=600)
+    args = (
+        "--backbone hrnet_w18_small_v2 --epochs 1 --height 64 --width 192 --batch-size 2 --workers 0 "
+        "--max-steps-per-epoch 1 --device cpu"
+    )
+    res = subprocess.run(
+        ["make", "-s", "paper", f"KITTI={kitti}", f"PAPER_OUT={out}", f"PAPER_ARGS={args}"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     for step in ("$ adi-prep match-road", "$ adi-prep road", "$ roadseg train", "$ roadseg eval", "$ roadseg predict"):
         assert step in res.stdout, step

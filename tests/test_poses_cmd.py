@@ -20,8 +20,17 @@ T0_NS = 1_317_042_145_964_389_445  # 2011-09-26 13:02:25.96 UTC
 def synthetic_drive(tmp_path_factory):
     """A drive with a 100 Hz _extract sibling, 10 Hz synced OXTS and groundtruth/poses_imu.txt."""
     root = tmp_path_factory.mktemp("raw") / "2011_09_26"
-    d = simulate_drive(SimConfig(duration_s=12, accel_bias=(0.02, 0.0, 0.0), accel_noise_sd=0.005,
-                                 gyro_noise_sd=5e-5, pos_gm_sigma=0.05, pos_white_sigma=0.01), seed=21)
+    d = simulate_drive(
+        SimConfig(
+            duration_s=12,
+            accel_bias=(0.02, 0.0, 0.0),
+            accel_noise_sd=0.005,
+            gyro_noise_sd=5e-5,
+            pos_gm_sigma=0.05,
+            pos_white_sigma=0.01,
+        ),
+        seed=21,
+    )
     ns = T0_NS + np.round(d.t * 1e9).astype(np.int64)
     sync = np.arange(5, len(d.t) - 5, 10)
     drive = root / "2011_09_26_drive_0042_sync"
@@ -36,8 +45,9 @@ def synthetic_drive(tmp_path_factory):
 
 def test_real_sample_drive_smoother_poses(raw_sample_drive, tmp_path):
     out = tmp_path / "poses.txt"
-    res = CliRunner().invoke(main, ["poses", "--drive", str(raw_sample_drive), "--out", str(out),
-                                    "--cov", str(tmp_path / "cov.txt")])
+    res = CliRunner().invoke(
+        main, ["poses", "--drive", str(raw_sample_drive), "--out", str(out), "--cov", str(tmp_path / "cov.txt")]
+    )
     assert res.exit_code == 0, res.output
     T = read_poses_txt(out)
     assert T.shape == (108, 4, 4)
@@ -51,8 +61,22 @@ def test_real_sample_drive_smoother_poses(raw_sample_drive, tmp_path):
 def test_synthetic_drive_report_against_ground_truth(synthetic_drive, tmp_path):
     drive, gt = synthetic_drive
     out, rep = tmp_path / "p.txt", tmp_path / "report"
-    res = CliRunner().invoke(main, ["poses", "--drive", str(drive), "--out", str(out), "--source", "filter",
-                                    "--loop", "open", "--report", str(rep)])
+    res = CliRunner().invoke(
+        main,
+        [
+            "poses",
+            "--drive",
+            str(drive),
+            "--out",
+            str(out),
+            "--source",
+            "filter",
+            "--loop",
+            "open",
+            "--report",
+            str(rep),
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert read_poses_txt(out).shape == gt.shape
     for name in ("report.md", "report.json", "trajectory.png", "differences.png", "innovations.png", "rpe.png"):
@@ -68,8 +92,9 @@ def test_synthetic_drive_report_against_ground_truth(synthetic_drive, tmp_path):
 def test_rate_10_uses_the_synced_records(synthetic_drive, tmp_path):
     drive, gt = synthetic_drive
     out = tmp_path / "p.txt"
-    res = CliRunner().invoke(main, ["poses", "--drive", str(drive), "--out", str(out), "--rate", "10",
-                                    "--source", "oxts"])
+    res = CliRunner().invoke(
+        main, ["poses", "--drive", str(drive), "--out", str(out), "--rate", "10", "--source", "oxts"]
+    )
     assert res.exit_code == 0, res.output
     T = read_poses_txt(out)
     assert np.abs(T[:, :3, 3] - gt[:, :3, 3]).max() < 0.5
@@ -98,8 +123,12 @@ def test_bad_input_gives_a_clear_error(case, tmp_path, synthetic_drive):
     assert res.exit_code == 1, res.output
     assert "Traceback" not in res.output and res.exception is None or isinstance(res.exception, SystemExit)
     assert "Error:" in res.output
-    expected = {"missing": "no such folder", "no_oxts": "no oxts/ folder", "bad_record": "0000000003.txt",
-                "no_out_dir": "output folder does not exist"}[case]
+    expected = {
+        "missing": "no such folder",
+        "no_oxts": "no oxts/ folder",
+        "bad_record": "0000000003.txt",
+        "no_out_dir": "output folder does not exist",
+    }[case]
     assert expected in res.output
     assert not out.exists()
 

@@ -28,8 +28,11 @@ def _one_torch_thread():
 def _checkpoint(tmp_path, name, h=32, w=64):
     cfg = get_config(name, backbone="hrnet_w18_small_v2")
     torch.manual_seed(0)
-    conf = {"model": cfg.to_dict(), "train": {"height": h, "width": w},
-            "adi_norm": AdiNorm((0.1,) * 3, (0.2,) * 3).to_dict()}
+    conf = {
+        "model": cfg.to_dict(),
+        "train": {"height": h, "width": w},
+        "adi_norm": AdiNorm((0.1,) * 3, (0.2,) * 3).to_dict(),
+    }
     return save_atomic(model_checkpoint(build_model(cfg), conf), tmp_path / f"{name}.pt")
 
 
@@ -69,19 +72,23 @@ def test_predict_errors(tmp_path):
     ck = _checkpoint(tmp_path, "paper-rgb-s")
     r = CliRunner().invoke(roadseg, ["predict", "--ckpt", str(ck), "--out", str(tmp_path / "o")])
     assert r.exit_code == 1 and "either --data" in r.output
-    r = CliRunner().invoke(roadseg, ["predict", "--ckpt", str(ck), "--data", str(tmp_path / "no.h5"),
-                                     "--out", str(tmp_path / "o")])
+    r = CliRunner().invoke(
+        roadseg, ["predict", "--ckpt", str(ck), "--data", str(tmp_path / "no.h5"), "--out", str(tmp_path / "o")]
+    )
     assert r.exit_code == 1 and "no.h5: cache file not found" in r.output
 
 
 def test_predict_from_a_raw_drive_runs_the_preprocessing(tmp_path):
     fakedrive = pytest.importorskip("adi_prep._testing.fakedrive")
-    drive = fakedrive.write_fake_drive(tmp_path / "raw", fakedrive.FakeDriveConfig(
-        n_frames=2, n_beams=8, n_azimuth=300, image_scale=0.25))
+    drive = fakedrive.write_fake_drive(
+        tmp_path / "raw", fakedrive.FakeDriveConfig(n_frames=2, n_beams=8, n_azimuth=300, image_scale=0.25)
+    )
     ck = _checkpoint(tmp_path, "paper-fusion-s", h=64, w=224)
     out = tmp_path / "pred"
-    r = CliRunner().invoke(roadseg, ["predict", "--ckpt", str(ck), "--drive", str(drive), "--out", str(out),
-                                     "--pose-source", "groundtruth"])
+    r = CliRunner().invoke(
+        roadseg,
+        ["predict", "--ckpt", str(ck), "--drive", str(drive), "--out", str(out), "--pose-source", "groundtruth"],
+    )
     assert r.exit_code == 0, r.output
     assert "preprocessing" in r.output and "pose estimation" in r.output
     got = sorted(p.name for p in out.glob("*.png"))
@@ -91,8 +98,22 @@ def test_predict_from_a_raw_drive_runs_the_preprocessing(tmp_path):
     assert "streamed:" in r.output and "frames/s" in r.output
     # sequential (no worker) gives exactly the streamed path's outputs
     out0 = tmp_path / "pred0"
-    r = CliRunner().invoke(roadseg, ["predict", "--ckpt", str(ck), "--drive", str(drive), "--out", str(out0),
-                                     "--pose-source", "groundtruth", "--prep-workers", "0"])
+    r = CliRunner().invoke(
+        roadseg,
+        [
+            "predict",
+            "--ckpt",
+            str(ck),
+            "--drive",
+            str(drive),
+            "--out",
+            str(out0),
+            "--pose-source",
+            "groundtruth",
+            "--prep-workers",
+            "0",
+        ],
+    )
     assert r.exit_code == 0, r.output
     for name in got:
         a = cv2.imread(str(out / name), cv2.IMREAD_UNCHANGED)

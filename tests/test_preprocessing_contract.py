@@ -38,19 +38,35 @@ def _one_torch_thread():
 
 
 def test_prep_config_round_trips_through_the_cache_params():
-    cfg = PrepConfig(adi_mode="standard", pose_source="oxts",
-                     adi=AdiParams(window_h=11, window_w=5, max_3d_dist_m=0.4, scale_m_per_px=0.02),
-                     normals=NormalParams())
+    cfg = PrepConfig(
+        adi_mode="standard",
+        pose_source="oxts",
+        adi=AdiParams(window_h=11, window_w=5, max_3d_dist_m=0.4, scale_m_per_px=0.02),
+        normals=NormalParams(),
+    )
     assert prep_config_from_params(json.loads(json.dumps(cfg.to_dict()))) == cfg
     assert prep_config_from_params(PrepConfig().to_dict()) == PrepConfig()
 
 
 def test_contract_keys_and_differences_by_hand():
-    params = {"adi_mode": "temporal", "pose_source": "smoother", "adi_window_h": 21, "normals_k": 7,
-              "drive": "/x", "frames": ":", "adi_channels": ["t"], "plard_alpha": 1.0}
+    params = {
+        "adi_mode": "temporal",
+        "pose_source": "smoother",
+        "adi_window_h": 21,
+        "normals_k": 7,
+        "drive": "/x",
+        "frames": ":",
+        "adi_channels": ["t"],
+        "plard_alpha": 1.0,
+    }
     c = contract_from_params(params, "adi")
-    assert c == {"adi_mode": "temporal", "pose_source": "smoother", "adi_window_h": 21, "plard_alpha": 1.0,
-                 "lidar_modality": "adi"}
+    assert c == {
+        "adi_mode": "temporal",
+        "pose_source": "smoother",
+        "adi_window_h": 21,
+        "plard_alpha": 1.0,
+        "lidar_modality": "adi",
+    }
     other = dict(c, adi_mode="standard")
     del other["plard_alpha"]
     assert differences(c, other) == {"adi_mode": ("temporal", "standard"), "plard_alpha": (1.0, None)}
@@ -65,8 +81,10 @@ def caches(tmp_path_factory):
     out = {}
     for mode in ("standard", "temporal"):
         path = root / f"{mode}.h5"
-        r = CliRunner().invoke(adi_prep, ["kitti", "--drive", str(drive), "--out", str(path), "--adi", mode,
-                                          "--pose-source", "groundtruth"])
+        r = CliRunner().invoke(
+            adi_prep,
+            ["kitti", "--drive", str(drive), "--out", str(path), "--adi", mode, "--pose-source", "groundtruth"],
+        )
         assert r.exit_code == 0, r.output
         out[mode] = path
     return drive, out
@@ -75,8 +93,12 @@ def caches(tmp_path_factory):
 def _checkpoint(path: Path, preprocessing: dict) -> Path:
     cfg = get_config("paper-fusion-s", backbone="hrnet_w18_small_v2")
     torch.manual_seed(0)
-    conf = {"model": cfg.to_dict(), "train": {"height": 64, "width": 224},
-            "adi_norm": AdiNorm((0.1,) * 3, (0.2,) * 3).to_dict(), "preprocessing": preprocessing}
+    conf = {
+        "model": cfg.to_dict(),
+        "train": {"height": 64, "width": 224},
+        "adi_norm": AdiNorm((0.1,) * 3, (0.2,) * 3).to_dict(),
+        "preprocessing": preprocessing,
+    }
     return save_atomic(model_checkpoint(build_model(cfg), conf), path)
 
 
@@ -94,15 +116,42 @@ def test_standard_model_refuses_temporal_input_and_uses_its_own_preprocessing_by
     # a cache preprocessed differently is refused, naming the key
     r = run(roadseg, ["predict", "--ckpt", str(ck), "--data", str(c["temporal"]), "--out", str(tmp_path / "a")])
     assert r.exit_code == 1 and "adi_mode" in r.output and "--allow-preprocessing-mismatch" in r.output
-    r = run(roadseg, ["predict", "--ckpt", str(ck), "--data", str(c["temporal"]), "--out", str(tmp_path / "a"),
-                      "--allow-preprocessing-mismatch"])
+    r = run(
+        roadseg,
+        [
+            "predict",
+            "--ckpt",
+            str(ck),
+            "--data",
+            str(c["temporal"]),
+            "--out",
+            str(tmp_path / "a"),
+            "--allow-preprocessing-mismatch",
+        ],
+    )
     assert r.exit_code == 0, r.output
     # a raw drive asked for with the temporal ADI is refused; with matching options it runs
-    r = run(roadseg, ["predict", "--ckpt", str(ck), "--drive", str(drive), "--out", str(tmp_path / "b"),
-                      "--adi", "temporal"])
+    r = run(
+        roadseg,
+        ["predict", "--ckpt", str(ck), "--drive", str(drive), "--out", str(tmp_path / "b"), "--adi", "temporal"],
+    )
     assert r.exit_code == 1 and "adi_mode" in r.output
-    r = run(roadseg, ["predict", "--ckpt", str(ck), "--drive", str(drive), "--out", str(tmp_path / "b"),
-                      "--adi", "standard", "--pose-source", "groundtruth"])
+    r = run(
+        roadseg,
+        [
+            "predict",
+            "--ckpt",
+            str(ck),
+            "--drive",
+            str(drive),
+            "--out",
+            str(tmp_path / "b"),
+            "--adi",
+            "standard",
+            "--pose-source",
+            "groundtruth",
+        ],
+    )
     assert r.exit_code == 0, r.output
     # no options: the training caches' parameters, so the drive gives what the standard cache gives
     r = run(roadseg, ["predict", "--ckpt", str(ck), "--drive", str(drive), "--out", str(tmp_path / "d")])

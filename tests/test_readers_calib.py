@@ -18,19 +18,31 @@ from adi_prep.readers.calib import (
 from adi_prep.readers.errors import KittiFormatError, KittiMissingError
 
 # Values read off the real 2011_09_26 calibration files.
-R_RECT_00 = np.array([[9.999239e-01, 9.837760e-03, -7.445048e-03],
-                      [-9.869795e-03, 9.999421e-01, -4.278459e-03],
-                      [7.402527e-03, 4.351614e-03, 9.999631e-01]])
-VELO_R = np.array([[7.533745e-03, -9.999714e-01, -6.166020e-04],
-                   [1.480249e-02, 7.280733e-04, -9.998902e-01],
-                   [9.998621e-01, 7.523790e-03, 1.480755e-02]])
+R_RECT_00 = np.array(
+    [
+        [9.999239e-01, 9.837760e-03, -7.445048e-03],
+        [-9.869795e-03, 9.999421e-01, -4.278459e-03],
+        [7.402527e-03, 4.351614e-03, 9.999631e-01],
+    ]
+)
+VELO_R = np.array(
+    [
+        [7.533745e-03, -9.999714e-01, -6.166020e-04],
+        [1.480249e-02, 7.280733e-04, -9.998902e-01],
+        [9.998621e-01, 7.523790e-03, 1.480755e-02],
+    ]
+)
 VELO_T = np.array([-4.069766e-03, -7.631618e-02, -2.717806e-01])
 IMU_T = np.array([-8.086759e-01, 3.195559e-01, -7.997231e-01])
-P_RECT_02 = np.array([[7.215377e+02, 0.0, 6.095593e+02, 4.485728e+01],
-                      [0.0, 7.215377e+02, 1.728540e+02, 2.163791e-01],
-                      [0.0, 0.0, 1.0, 2.745884e-03]])
-P_RECT_03_03 = -3.395242e+02
-P_RECT_01_03 = -3.875744e+02
+P_RECT_02 = np.array(
+    [
+        [7.215377e02, 0.0, 6.095593e02, 4.485728e01],
+        [0.0, 7.215377e02, 1.728540e02, 2.163791e-01],
+        [0.0, 0.0, 1.0, 2.745884e-03],
+    ]
+)
+P_RECT_03_03 = -3.395242e02
+P_RECT_01_03 = -3.875744e02
 
 
 @pytest.fixture(scope="module")
@@ -50,8 +62,11 @@ def test_read_calib_file_skips_non_numbers(date_dir: Path) -> None:
 
 def test_missing_required_key_names_file_and_key(tmp_path: Path, date_dir: Path) -> None:
     path = tmp_path / "calib_velo_to_cam.txt"
-    path.write_text("".join(line for line in (date_dir / path.name).read_text().splitlines(keepends=True)
-                            if not line.startswith("T:")))
+    path.write_text(
+        "".join(
+            line for line in (date_dir / path.name).read_text().splitlines(keepends=True) if not line.startswith("T:")
+        )
+    )
     with pytest.raises(KittiFormatError) as err:
         read_calib_file(path, required=("R", "T"))
     assert str(err.value).startswith(str(path)) and "'T'" in str(err.value)
@@ -89,9 +104,9 @@ def test_composed_matrices_by_hand(date_dir: Path) -> None:
     rect[:3, :3] = R_RECT_00
     t_cam0 = rect @ unrect
     np.testing.assert_allclose(c.T_cam0_velo, t_cam0, rtol=0, atol=1e-15)
-    for cam, p03 in ((1, P_RECT_01_03), (2, 4.485728e+01), (3, P_RECT_03_03)):
+    for cam, p03 in ((1, P_RECT_01_03), (2, 4.485728e01), (3, P_RECT_03_03)):
         shift = np.eye(4)
-        shift[0, 3] = p03 / 7.215377e+02  # pykitti: x translation from P_rect column 3 / fx
+        shift[0, 3] = p03 / 7.215377e02  # pykitti: x translation from P_rect column 3 / fx
         expected = shift @ t_cam0
         np.testing.assert_allclose(getattr(c, f"T_cam{cam}_velo"), expected, rtol=0, atol=1e-15)
         np.testing.assert_allclose(c.T_cam_velo(cam), expected, rtol=0, atol=1e-15)
@@ -101,8 +116,8 @@ def test_composed_matrices_by_hand(date_dir: Path) -> None:
     np.testing.assert_allclose(c.T_cam2_imu, c.T_cam2_velo @ imu, rtol=0, atol=1e-15)
     np.testing.assert_allclose(c.T_imu_velo @ c.T_velo_imu, np.eye(4), atol=1e-12)
     # stereo baseline: the camera 2 and 3 centres differ by (P03[0,3] - P02[0,3]) / fx along x
-    assert c.b_rgb == pytest.approx((4.485728e+01 - P_RECT_03_03) / 7.215377e+02, abs=1e-6)
-    assert c.b_gray == pytest.approx(-P_RECT_01_03 / 7.215377e+02, abs=1e-6)
+    assert c.b_rgb == pytest.approx((4.485728e01 - P_RECT_03_03) / 7.215377e02, abs=1e-6)
+    assert c.b_gray == pytest.approx(-P_RECT_01_03 / 7.215377e02, abs=1e-6)
 
 
 def test_velo_to_image_projects_like_reference(date_dir: Path) -> None:
@@ -139,11 +154,11 @@ def test_road_calib_all_keys(road_sample_root: Path) -> None:
     assert c.Tr_velo_to_cam.shape == c.Tr_imu_to_velo.shape == c.Tr_cam_to_road.shape == (3, 4)
     # Tr_cam_to_road read off the file
     assert c.Tr_cam_to_road[0, 0] == 9.999570839814e-01
-    assert c.Tr_cam_to_road[1, 3] == -1.597134401910e+00
+    assert c.Tr_cam_to_road[1, 3] == -1.597134401910e00
     assert c.Tr_cam_to_road[2, 3] == 2.788606298060e-01
     np.testing.assert_array_equal(c.Tr_cam_to_road_4x4[:3], c.Tr_cam_to_road)
     np.testing.assert_array_equal(c.Tr_cam_to_road_4x4[3], [0, 0, 0, 1])
-    assert c.P2[0, 3] == 4.485728e+01 and c.P3[0, 3] == -3.395242e+02
+    assert c.P2[0, 3] == 4.485728e01 and c.P3[0, 3] == -3.395242e02
     assert c.Tr_imu_to_velo[0, 3] == -8.086759e-01
 
 
@@ -161,8 +176,9 @@ def test_road_and_raw_calibration_agree(road_sample_root: Path, date_dir: Path) 
 def test_road_calib_missing_key(tmp_path: Path, road_sample_root: Path, key: str) -> None:
     src = road_sample_root / "training" / "calib" / "um_000000.txt"
     path = tmp_path / "um_000000.txt"
-    path.write_text("".join(line for line in src.read_text().splitlines(keepends=True)
-                            if not line.startswith(key + ":")))
+    path.write_text(
+        "".join(line for line in src.read_text().splitlines(keepends=True) if not line.startswith(key + ":"))
+    )
     with pytest.raises(KittiFormatError) as err:
         read_road_calib(path)
     assert str(err.value).startswith(str(path)) and f"'{key}'" in str(err.value)

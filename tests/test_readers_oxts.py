@@ -24,7 +24,12 @@ def test_field_names() -> None:
     assert len(OXTS_FIELDS) == 30 and len(set(OXTS_FIELDS)) == 30
     assert OXTS_FIELDS[:3] == ("lat", "lon", "alt") and OXTS_FIELDS[11:14] == ("ax", "ay", "az")
     assert OXTS_FIELDS[17:20] == ("wx", "wy", "wz") and OXTS_FIELDS[-5:] == (
-        "navstat", "numsats", "posmode", "velmode", "orimode")
+        "navstat",
+        "numsats",
+        "posmode",
+        "velmode",
+        "orimode",
+    )
 
 
 def test_real_drive_values(raw_sample_drive: Path) -> None:

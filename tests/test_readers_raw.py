@@ -60,7 +60,7 @@ def test_real_partial_drive(raw_sample_drive: Path) -> None:
     assert int(d.timestamps("image")[0]) == T0 + 961661696  # image_02: 13:02:25.961661696
     assert d.oxts.records["lat"][0] == 49.015003823272
     assert d.oxts is d.oxts  # cached
-    assert d.calib.P_rect_20[0, 3] == 4.485728e+01
+    assert d.calib.P_rect_20[0, 3] == 4.485728e01
     assert d.extract_oxts() is None and d.extract_path is None
     assert d.groundtruth is None
     assert d.problems() == []

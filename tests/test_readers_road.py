@@ -60,7 +60,7 @@ def test_real_ground_truth_decoding(road_sample_root: Path) -> None:
 def test_real_calib_and_no_velodyne(road_sample_root: Path) -> None:
     train = RoadDataset(road_sample_root, "training")
     frame = train["um_000000"]
-    assert frame.calib.Tr_cam_to_road[1, 3] == -1.597134401910e+00
+    assert frame.calib.Tr_cam_to_road[1, 3] == -1.597134401910e00
     assert frame.velodyne() is None and frame.velodyne_path is None
     with pytest.raises(KittiMissingError):
         _ = train["um_000001"].calib  # the sample has no calib for this frame
@@ -119,10 +119,12 @@ def test_problems_of_a_broken_folder(tmp_path: Path, road_sample_root: Path) -> 
     img = root / "training" / "image_2"
     shutil.copy(img / "um_000000.png", img / "um_000003.png")  # gap: 2 missing, no calib, no gt
     calib = root / "training" / "calib" / "um_000000.txt"
-    calib.write_text("".join(line for line in calib.read_text().splitlines(keepends=True)
-                             if not line.startswith("Tr_cam_to_road")))
+    calib.write_text(
+        "".join(line for line in calib.read_text().splitlines(keepends=True) if not line.startswith("Tr_cam_to_road"))
+    )
     (root / "training" / "gt_image_2" / "um_road_000000.png").rename(
-        root / "training" / "gt_image_2" / "um_road_000009.png")
+        root / "training" / "gt_image_2" / "um_road_000009.png"
+    )
     text = "\n".join(RoadDataset(root, "training").problems())
     assert "missing index 2" in text
     assert "'Tr_cam_to_road'" in text and "um_000003.txt: missing" in text
@@ -139,9 +141,11 @@ def test_frame_names() -> None:
 
 
 def test_mapping_round_trip(tmp_path: Path) -> None:
-    entries = {("training", "um_000012"): ("2011_09_26/2011_09_26_drive_0001_sync", 42),
-               ("training", "uu_000000"): ("2011_09_28/2011_09_28_drive_0016_sync", 0),
-               ("testing", "umm_000003"): ("2011_09_26/2011_09_26_drive_0002_sync", 7)}
+    entries = {
+        ("training", "um_000012"): ("2011_09_26/2011_09_26_drive_0001_sync", 42),
+        ("training", "uu_000000"): ("2011_09_28/2011_09_28_drive_0016_sync", 0),
+        ("testing", "umm_000003"): ("2011_09_26/2011_09_26_drive_0002_sync", 7),
+    }
     write_road_mapping(tmp_path / "map.txt", entries)
     assert read_road_mapping(tmp_path / "map.txt") == entries
     text = (tmp_path / "map.txt").read_text()
@@ -150,14 +154,17 @@ def test_mapping_round_trip(tmp_path: Path) -> None:
     assert read_road_mapping(tmp_path / "m2.txt") == {("training", "um_000001"): ("d/x_sync", 3)}
 
 
-@pytest.mark.parametrize(("line", "message"), [
-    ("training um_000001 d/x_sync", "found 3 fields"),
-    ("train um_000001 d/x_sync 3", "split must be"),
-    ("training um_1 d/x_sync 3", "not a road frame name"),
-    ("training um_000001 d/x_sync -3", "non-negative integer"),
-    ("training um_000001 d/x_sync 3.5", "non-negative integer"),
-    ("training um_000001 /abs/x_sync 3", "relative"),
-])
+@pytest.mark.parametrize(
+    ("line", "message"),
+    [
+        ("training um_000001 d/x_sync", "found 3 fields"),
+        ("train um_000001 d/x_sync 3", "split must be"),
+        ("training um_1 d/x_sync 3", "not a road frame name"),
+        ("training um_000001 d/x_sync -3", "non-negative integer"),
+        ("training um_000001 d/x_sync 3.5", "non-negative integer"),
+        ("training um_000001 /abs/x_sync 3", "relative"),
+    ],
+)
 def test_mapping_errors(tmp_path: Path, line: str, message: str) -> None:
     path = tmp_path / "map.txt"
     path.write_text(f"# header\n{line}\n")

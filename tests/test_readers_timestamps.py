@@ -47,8 +47,17 @@ def test_parse_and_format_are_inverse() -> None:
         assert parse_timestamp(format_timestamp(int(ns))) == int(ns)
 
 
-@pytest.mark.parametrize("bad", ["2011-09-26 13:02", "2011-13-26 13:02:25.1", "2011-09-26 25:02:25.1",
-                                 "2011-09-26 13:02:25.1234567890", "hello", "2011-02-30 00:00:00.0"])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        "2011-09-26 13:02",
+        "2011-13-26 13:02:25.1",
+        "2011-09-26 25:02:25.1",
+        "2011-09-26 13:02:25.1234567890",
+        "hello",
+        "2011-02-30 00:00:00.0",
+    ],
+)
 def test_bad_lines_raise_with_file_and_line(tmp_path: Path, bad: str) -> None:
     path = tmp_path / "timestamps.txt"
     path.write_text(f"2011-09-26 13:02:25.000000000\n{bad}\n")

@@ -66,8 +66,7 @@ def test_real_samples_labels_and_calibration(road_sample_root, tmp_path):
     assert fr["label"].shape == bgr.shape[:2]
     assert np.array_equal(fr["label"], expect)
     assert {0, 1, 255} <= set(np.unique(fr["label"]).tolist())
-    rgb = cv2.cvtColor(cv2.imread(str(road_sample_root / "training" / "image_2" / "um_000000.png")),
-                       cv2.COLOR_BGR2RGB)
+    rgb = cv2.cvtColor(cv2.imread(str(road_sample_root / "training" / "image_2" / "um_000000.png")), cv2.COLOR_BGR2RGB)
     assert np.array_equal(fr["rgb"], rgb)
 
 
@@ -76,8 +75,9 @@ def test_real_sample_without_calibration(road_sample_root, tmp_path):
     out = tmp_path / "v.h5"
     res = run("road", "--road-root", road_sample_root, "--out", out, "--split", "val", "--allow-missing-scans")
     assert res.exit_code != 0 and "calib/um_000001.txt" in res.output and "Traceback" not in res.output
-    res = run("road", "--road-root", road_sample_root, "--out", out, "--split", "val", "--allow-missing-scans",
-              "--skip-bad")
+    res = run(
+        "road", "--road-root", road_sample_root, "--out", out, "--split", "val", "--allow-missing-scans", "--skip-bad"
+    )
     assert res.exit_code != 0 and "no frame could be written" in res.output
     assert not out.exists() and not (tmp_path / "v.h5.partial").exists()
 
@@ -103,7 +103,13 @@ def test_split_rule(road_sample_root):
     # a small synthetic set (10 per category): the first 7 of each category train, the last 3 validate
     small = [F(c, i) for c in ("um", "uu") for i in range(10)]
     assert [(f.category, f.index) for f in split_road_frames(small, "val")] == [
-        ("um", 7), ("um", 8), ("um", 9), ("uu", 7), ("uu", 8), ("uu", 9)]
+        ("um", 7),
+        ("um", 8),
+        ("um", 9),
+        ("uu", 7),
+        ("uu", 8),
+        ("uu", 9),
+    ]
     assert len(split_road_frames(small, "train")) == 14
     # the real samples: um_000000, um_000001 -> 70 % of 2 rounds to 1 train frame, 1 val frame
     samples = RoadDataset(road_sample_root, "training")
@@ -120,9 +126,16 @@ def mapped_road(tmp_path_factory) -> dict:
     raw = RawDrive(drive)
     P2 = raw.calib.P_rect_20
     Tr = np.hstack([VELO_TO_CAM_R, VELO_TO_CAM_T[:, None]])
-    calib = {"P0": P2, "P1": P2, "P2": P2, "P3": P2, "R0_rect": R_RECT_00, "Tr_velo_to_cam": Tr,
-             "Tr_imu_to_velo": np.hstack([IMU_TO_VELO_R, IMU_TO_VELO_T[:, None]]),
-             "Tr_cam_to_road": np.hstack([np.eye(3), np.zeros((3, 1))])}
+    calib = {
+        "P0": P2,
+        "P1": P2,
+        "P2": P2,
+        "P3": P2,
+        "R0_rect": R_RECT_00,
+        "Tr_velo_to_cam": Tr,
+        "Tr_imu_to_velo": np.hstack([IMU_TO_VELO_R, IMU_TO_VELO_T[:, None]]),
+        "Tr_cam_to_road": np.hstack([np.eye(3), np.zeros((3, 1))]),
+    }
     road = root / "data_road" / "training"
     for sub in ("image_2", "calib", "gt_image_2", "velodyne"):
         (road / sub).mkdir(parents=True)
@@ -144,8 +157,21 @@ def test_mapped_frames_get_the_drive_temporal_adi(mapped_road, tmp_path):
     kitti = tmp_path / "k.h5"
     assert run("kitti", "--drive", m["drive"], "--out", kitti, "--pose-source", "groundtruth").exit_code == 0
     out = tmp_path / "val.h5"
-    res = run("road", "--road-root", m["road_root"], "--out", out, "--split", "val", "--raw-root",
-              m["root"] / "raw", "--mapping", m["mapping"], "--pose-source", "groundtruth")
+    res = run(
+        "road",
+        "--road-root",
+        m["road_root"],
+        "--out",
+        out,
+        "--split",
+        "val",
+        "--raw-root",
+        m["root"] / "raw",
+        "--mapping",
+        m["mapping"],
+        "--pose-source",
+        "groundtruth",
+    )
     assert res.exit_code == 0, res.output
     assert "1 of 1 frames with 3-channel ADIs" in res.output
     fr = read_frame(out, 0)
@@ -161,8 +187,21 @@ def test_mapped_frames_get_the_drive_temporal_adi(mapped_road, tmp_path):
 def test_unmapped_frames_get_standard_adis(mapped_road, tmp_path):
     m = mapped_road
     out = tmp_path / "train.h5"
-    res = run("road", "--road-root", m["road_root"], "--out", out, "--split", "train", "--raw-root",
-              m["root"] / "raw", "--mapping", m["mapping"], "--pose-source", "groundtruth")
+    res = run(
+        "road",
+        "--road-root",
+        m["road_root"],
+        "--out",
+        out,
+        "--split",
+        "train",
+        "--raw-root",
+        m["root"] / "raw",
+        "--mapping",
+        m["mapping"],
+        "--pose-source",
+        "groundtruth",
+    )
     assert res.exit_code == 0, res.output
     fr = read_frame(out, 0)
     assert fr["frame_id"] == "um_000001"

@@ -38,8 +38,9 @@ def conv_linear_macs(module: nn.Module, run) -> int:
 
 @pytest.mark.parametrize("config", ["paper-fusion-sd-n", "paper-lidar-s", "paper-fusion-s"])
 def test_cli_last_line_is_the_total_parameter_count(config):
-    result = CliRunner().invoke(main, ["summary", "--config", config, "--backbone", SMALL,
-                                       "--height", "64", "--width", "128"])
+    result = CliRunner().invoke(
+        main, ["summary", "--config", config, "--backbone", SMALL, "--height", "64", "--width", "128"]
+    )
     assert result.exit_code == 0, result.output
     last = result.output.rstrip("\n").splitlines()[-1]
     assert re.fullmatch(r"total parameters: \d+", last)

@@ -25,8 +25,9 @@ def drive_root(tmp_path_factory, kitti_samples: Path) -> Path:
     root = tmp_path_factory.mktemp("synth")
     calib = kitti_samples / "raw" / "2011_09_26"
     synth_drive(root, DriveConfig(frames=FRAMES, seed=3, size="small", calib_dir=str(calib)))
-    synth_road_set(root, RoadSetConfig(train_frames=2, test_frames=1, stride=2, seed=3, size="small",
-                                       calib_dir=str(calib)))
+    synth_road_set(
+        root, RoadSetConfig(train_frames=2, test_frames=1, stride=2, seed=3, size="small", calib_dir=str(calib))
+    )
     return root
 
 
@@ -75,8 +76,22 @@ def test_calibration_is_the_real_one_scaled_for_small(drive: RawDrive, kitti_sam
     np.testing.assert_array_equal(got.R_rect_00, real.R_rect_00)
     np.testing.assert_array_equal(got.T_cam0_velo_unrect, real.T_cam0_velo_unrect)
     np.testing.assert_array_equal(got.T_velo_imu, real.T_velo_imu)
-    p_real = np.array([7.215377e02, 0.0, 6.095593e02, 4.485728e01, 0.0, 7.215377e02, 1.728540e02, 2.163791e-01,
-                       0.0, 0.0, 1.0, 2.745884e-03]).reshape(3, 4)
+    p_real = np.array(
+        [
+            7.215377e02,
+            0.0,
+            6.095593e02,
+            4.485728e01,
+            0.0,
+            7.215377e02,
+            1.728540e02,
+            2.163791e-01,
+            0.0,
+            0.0,
+            1.0,
+            2.745884e-03,
+        ]
+    ).reshape(3, 4)
     np.testing.assert_allclose(got.P_rect_20, np.diag([310 / 1242, 94 / 375, 1.0]) @ p_real, rtol=1e-12)
     assert got.image_size(2) == (94, 310)
 
@@ -219,8 +234,11 @@ def test_road_set_reads_back_and_the_mapping_resolves(drive_root: Path, kitti_sa
 
 
 def _tree_digest(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 def test_same_seed_same_bytes(tmp_path: Path, kitti_samples: Path):
@@ -262,17 +280,59 @@ def test_cli_synth_prints_the_drive_last_and_reports_bad_input(tmp_path: Path, k
 
     calib = str(kitti_samples / "raw" / "2011_09_26")
     runner = CliRunner()
-    res = runner.invoke(main, ["synth", "--out", str(tmp_path), "--frames", "2", "--size", "small",
-                               "--drive-number", "42", "--calib-dir", calib])
+    res = runner.invoke(
+        main,
+        [
+            "synth",
+            "--out",
+            str(tmp_path),
+            "--frames",
+            "2",
+            "--size",
+            "small",
+            "--drive-number",
+            "42",
+            "--calib-dir",
+            calib,
+        ],
+    )
     assert res.exit_code == 0, res.output
     last = res.output.strip().splitlines()[-1]
     assert Path(last) == tmp_path / "2011_09_26" / "2011_09_26_drive_0042_sync"
     assert len(RawDrive(last)) == 2 and len(load_oxts(Path(last) / "oxts")) == 2
-    again = runner.invoke(main, ["synth", "--out", str(tmp_path), "--frames", "2", "--size", "small",
-                                 "--drive-number", "42", "--calib-dir", calib])
+    again = runner.invoke(
+        main,
+        [
+            "synth",
+            "--out",
+            str(tmp_path),
+            "--frames",
+            "2",
+            "--size",
+            "small",
+            "--drive-number",
+            "42",
+            "--calib-dir",
+            calib,
+        ],
+    )
     assert again.exit_code == 1 and "already exists" in again.output and "Traceback" not in again.output
-    other = runner.invoke(main, ["synth", "--out", str(tmp_path), "--frames", "2", "--size", "kitti",
-                                 "--drive-number", "43", "--calib-dir", calib])
+    other = runner.invoke(
+        main,
+        [
+            "synth",
+            "--out",
+            str(tmp_path),
+            "--frames",
+            "2",
+            "--size",
+            "kitti",
+            "--drive-number",
+            "43",
+            "--calib-dir",
+            calib,
+        ],
+    )
     assert other.exit_code == 1 and "calib_cam_to_cam.txt" in other.output
     empty = tmp_path / "nocalib"
     empty.mkdir()
@@ -280,12 +340,12 @@ def test_cli_synth_prints_the_drive_last_and_reports_bad_input(tmp_path: Path, k
     assert bad.exit_code == 1 and str(empty) in bad.output
 
 
-
 @pytest.mark.slow
 def test_kitti_size_drive(tmp_path: Path, kitti_samples: Path):
     """A KITTI-size drive: 375 x 1242 images, ~120k points per scan, road returns on road pixels (>= 98 %)."""
-    path = synth_drive(tmp_path, DriveConfig(frames=3, seed=2, size="kitti",
-                                             calib_dir=str(kitti_samples / "raw" / "2011_09_26")))
+    path = synth_drive(
+        tmp_path, DriveConfig(frames=3, seed=2, size="kitti", calib_dir=str(kitti_samples / "raw" / "2011_09_26"))
+    )
     d = RawDrive(path)
     assert d.image(0).shape == (375, 1242, 3)
     real = load_raw_calib(kitti_samples / "raw" / "2011_09_26")

@@ -95,8 +95,9 @@ def position_errors_m(states, lla_true: np.ndarray) -> np.ndarray:
     lat = np.degrees([s[0] for s in states])
     lon = np.degrees([s[1] for s in states])
     alt = np.array([s[2] for s in states])
-    n, e, d = pymap3d.geodetic2ned(lat, lon, alt, lla_true[: len(alt), 0], lla_true[: len(alt), 1],
-                                   lla_true[: len(alt), 2])
+    n, e, d = pymap3d.geodetic2ned(
+        lat, lon, alt, lla_true[: len(alt), 0], lla_true[: len(alt), 1], lla_true[: len(alt), 2]
+    )
     return np.stack([n, e, d], -1)
 
 
@@ -130,8 +131,14 @@ def _stationary_expectation(res):
     h = res.true_lla_100hz[0, 2]
     roll, pitch, yaw = res.true_euler_100hz[0]
     # C_b^n = T_ned<-enu Rz Ry Rx diag(1,-1,-1) (reference.md §1), written out with plain matrices
-    cz, sz, cy, sy, cx, sx = (math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch), math.cos(roll),
-                              math.sin(roll))
+    cz, sz, cy, sy, cx, sx = (
+        math.cos(yaw),
+        math.sin(yaw),
+        math.cos(pitch),
+        math.sin(pitch),
+        math.cos(roll),
+        math.sin(roll),
+    )
     Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
     Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
     Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
@@ -162,16 +169,18 @@ def test_stationary_imu_is_gravity_and_earth_rate(stationary_drive):
     np.testing.assert_array_less(np.abs(acc.mean(0) - res.accel_bias - f_exp), 4.5 * sd_a)
     np.testing.assert_array_less(np.abs(gyr.mean(0) - res.gyro_bias - w_exp), 4.5 * sd_w)
     # magnitude: |f| = g within noise and bias
-    assert np.linalg.norm(acc.mean(0)) == pytest.approx(np.linalg.norm(ref_gravity(
-        math.radians(res.true_lla_100hz[0, 0]), res.true_lla_100hz[0, 2])), abs=0.05)
+    assert np.linalg.norm(acc.mean(0)) == pytest.approx(
+        np.linalg.norm(ref_gravity(math.radians(res.true_lla_100hz[0, 0]), res.true_lla_100hz[0, 2])), abs=0.05
+    )
     # white noise of the configured size (per-sample SD from the PSD, reference.md §3 tactical example)
     assert acc.std(0) == pytest.approx(np.full(3, sd_a * math.sqrt(n)), rel=0.2)
     assert gyr.std(0) == pytest.approx(np.full(3, sd_w * math.sqrt(n)), rel=0.2)
 
 
 def test_stationary_perfect_imu_is_exact(layout):
-    res = simulate_motion(layout, 50, seed=2, config=MotionConfig(imu_grade="perfect",
-                                                                  speed=SpeedProfile(stationary_s=3.0)))
+    res = simulate_motion(
+        layout, 50, seed=2, config=MotionConfig(imu_grade="perfect", speed=SpeedProfile(stationary_s=3.0))
+    )
     t = (res.times_100hz_ns - res.config.start_time_ns) * 1e-9
     f_exp, w_exp = _stationary_expectation(res)
     imu = res.true_imu_100hz[t < 2.9]
@@ -218,13 +227,19 @@ def test_noise_free_imu_through_navigation_mechanization(perfect_drive):
     ns = res.times_100hz_ns[keep]
     rec = res.oxts_100hz[keep]
     lla = res.true_lla_100hz[keep]
-    state0 = ins.NavState(math.radians(lla[0, 0]), math.radians(lla[0, 1]), lla[0, 2],
-                          res.true_velocity_ned[keep][0], res.true_C_b_n_100hz[keep][0])
+    state0 = ins.NavState(
+        math.radians(lla[0, 0]),
+        math.radians(lla[0, 1]),
+        lla[0, 2],
+        res.true_velocity_ned[keep][0],
+        res.true_C_b_n_100hz[keep][0],
+    )
     f = np.stack([rec["ax"], -rec["ay"], -rec["az"]], -1)[1:]
     w = np.stack([rec["wx"], -rec["wy"], -rec["wz"]], -1)[1:]
     pos, vel, _ = ins.mechanize(state0, np.diff(ns) * 1e-9, f, w)
-    n, e, d = pymap3d.geodetic2ned(np.degrees(pos[:, 0]), np.degrees(pos[:, 1]), pos[:, 2],
-                                   lla[:, 0], lla[:, 1], lla[:, 2])
+    n, e, d = pymap3d.geodetic2ned(
+        np.degrees(pos[:, 0]), np.degrees(pos[:, 1]), pos[:, 2], lla[:, 0], lla[:, 1], lla[:, 2]
+    )
     assert max(np.abs(n).max(), np.abs(e).max(), np.abs(d).max()) < 1e-4
     assert np.abs(vel - res.true_velocity_ned[keep]).max() < 1e-6
 
@@ -263,8 +278,12 @@ def test_velocity_and_body_rate_match_finite_differences(layout):
     w_mid = np.einsum("j,kjd->kd", simpson, w_all)
     L = np.radians(res.true_lla_100hz[101:2000, 0])
     w_ie_enu = WIE * np.stack([np.zeros_like(L), np.cos(L), np.sin(L)], -1)
-    C_enu_body = np.einsum("ij,kjl,lm->kim", np.array([[0, 1, 0], [1, 0, 0], [0, 0, -1]]),
-                           res.true_C_b_n_100hz[101:2000], np.diag([1, -1, -1]))
+    C_enu_body = np.einsum(
+        "ij,kjl,lm->kim",
+        np.array([[0, 1, 0], [1, 0, 0], [0, 0, -1]]),
+        res.true_C_b_n_100hz[101:2000],
+        np.diag([1, -1, -1]),
+    )
     w_ie_body = np.einsum("kji,kj->ki", C_enu_body, w_ie_enu)
     np.testing.assert_allclose(res.true_imu_100hz[101:2000, 3:], w_mid + w_ie_body, atol=3e-5)
     assert np.abs(w_mid).max() > 0.01  # a real signal, not only Earth rate
@@ -290,10 +309,12 @@ def test_level_frame_and_velocity_fields(stationary_drive, perfect_drive, raw_sa
     assert np.abs(ve * np.sin(yaw) - vn * np.cos(yaw) - vl).max() < 0.04
     moving = rec[rec["vf"] > 5.0]
     assert len(moving) > 100
-    np.testing.assert_allclose(moving["vf"], moving["ve"] * np.cos(moving["yaw"]) + moving["vn"] * np.sin(
-        moving["yaw"]), atol=1e-12)
-    np.testing.assert_allclose(moving["vl"], moving["ve"] * np.sin(moving["yaw"]) - moving["vn"] * np.cos(
-        moving["yaw"]), atol=1e-12)
+    np.testing.assert_allclose(
+        moving["vf"], moving["ve"] * np.cos(moving["yaw"]) + moving["vn"] * np.sin(moving["yaw"]), atol=1e-12
+    )
+    np.testing.assert_allclose(
+        moving["vl"], moving["ve"] * np.sin(moving["yaw"]) - moving["vn"] * np.cos(moving["yaw"]), atol=1e-12
+    )
     # status fields like the real sample's (navstat 4, modes 6), satellites in range
     assert set(rec["navstat"]) == {4.0} and set(rec["posmode"]) == {6.0} and set(rec["orimode"]) == {6.0}
     assert rec["numsats"].min() >= 8 and rec["numsats"].max() <= 12
@@ -410,8 +431,9 @@ def test_oxts_jumps_are_steps_of_the_configured_size(layout):
 
 
 def test_gps_outage_drifts_and_is_reported(layout):
-    ox = OxtsErrorModel(jump_rate_hz=0.0, outages_s=((10.0, 20.0),), outage_drift_vel=0.05, outage_drift_acc=0.005,
-                        outage_recover_s=2.0)
+    ox = OxtsErrorModel(
+        jump_rate_hz=0.0, outages_s=((10.0, 20.0),), outage_drift_vel=0.05, outage_drift_acc=0.005, outage_recover_s=2.0
+    )
     res = simulate_motion(layout, 600, seed=13, config=MotionConfig(oxts=ox))
     rec, lla = res.oxts_100hz, res.true_lla_100hz
     t = (res.times_100hz_ns - res.times_100hz_ns[0]) * 1e-9
@@ -446,8 +468,16 @@ def test_determinism_and_seed_dependence(layout):
     a = simulate_motion(layout, 120, seed=3, config=cfg)
     b = simulate_motion(layout, 120, seed=3, config=cfg)
     c = simulate_motion(layout, 120, seed=4, config=cfg)
-    for name in ("times_100hz_ns", "scan_times_ns", "T_world_imu_100hz", "T_world_imu_scan", "oxts_100hz",
-                 "oxts_scan", "accel_bias_100hz", "gyro_bias_100hz"):
+    for name in (
+        "times_100hz_ns",
+        "scan_times_ns",
+        "T_world_imu_100hz",
+        "T_world_imu_scan",
+        "oxts_100hz",
+        "oxts_scan",
+        "accel_bias_100hz",
+        "gyro_bias_100hz",
+    ):
         assert getattr(a, name).tobytes() == getattr(b, name).tobytes(), name
     assert a.oxts_100hz.tobytes() != c.oxts_100hz.tobytes()
     assert not np.allclose(a.accel_bias, c.accel_bias)
@@ -494,8 +524,15 @@ def test_speed_profile_limits(layout):
 
 
 def test_body_rolls_in_curves_and_pitches_under_acceleration(layout):
-    sus = Suspension(roll_deg=0.0, pitch_deg=0.0, heave_m=0.0, roll_per_lat_accel_deg=0.5, pitch_per_accel_deg=0.2,
-                     vibration_deg=(0.0, 0.0, 0.0), vibration_heave_m=0.0)
+    sus = Suspension(
+        roll_deg=0.0,
+        pitch_deg=0.0,
+        heave_m=0.0,
+        roll_per_lat_accel_deg=0.5,
+        pitch_per_accel_deg=0.2,
+        vibration_deg=(0.0, 0.0, 0.0),
+        vibration_heave_m=0.0,
+    )
     res = simulate_motion(layout, 900, seed=9, config=MotionConfig(suspension=sus))
     t = (res.times_100hz_ns - res.config.start_time_ns) * 1e-9
     s, v, a = res.trajectory.station(t)

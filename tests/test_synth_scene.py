@@ -20,12 +20,48 @@ from adi_prep.synth.scene import (
 )
 
 # Real 2011_09_26 values (read off calib_cam_to_cam.txt / calib_velo_to_cam.txt of the shared samples).
-P_RECT_02 = np.array([7.215377e02, 0.0, 6.095593e02, 4.485728e01, 0.0, 7.215377e02, 1.728540e02, 2.163791e-01,
-                      0.0, 0.0, 1.0, 2.745884e-03]).reshape(3, 4)
-R_RECT_00 = np.array([9.999239e-01, 9.837760e-03, -7.445048e-03, -9.869795e-03, 9.999421e-01, -4.278459e-03,
-                      7.402527e-03, 4.351614e-03, 9.999631e-01]).reshape(3, 3)
-R_VC = np.array([7.533745e-03, -9.999714e-01, -6.166020e-04, 1.480249e-02, 7.280733e-04, -9.998902e-01,
-                 9.998621e-01, 7.523790e-03, 1.480755e-02]).reshape(3, 3)
+P_RECT_02 = np.array(
+    [
+        7.215377e02,
+        0.0,
+        6.095593e02,
+        4.485728e01,
+        0.0,
+        7.215377e02,
+        1.728540e02,
+        2.163791e-01,
+        0.0,
+        0.0,
+        1.0,
+        2.745884e-03,
+    ]
+).reshape(3, 4)
+R_RECT_00 = np.array(
+    [
+        9.999239e-01,
+        9.837760e-03,
+        -7.445048e-03,
+        -9.869795e-03,
+        9.999421e-01,
+        -4.278459e-03,
+        7.402527e-03,
+        4.351614e-03,
+        9.999631e-01,
+    ]
+).reshape(3, 3)
+R_VC = np.array(
+    [
+        7.533745e-03,
+        -9.999714e-01,
+        -6.166020e-04,
+        1.480249e-02,
+        7.280733e-04,
+        -9.998902e-01,
+        9.998621e-01,
+        7.523790e-03,
+        1.480755e-02,
+    ]
+).reshape(3, 3)
 T_VC = np.array([-4.069766e-03, -7.631618e-02, -2.717806e-01])
 
 
@@ -134,7 +170,7 @@ def test_camera_hits_project_back_to_their_pixels(scene):
     hits, _ = cast_camera(scene, cam, T, scene.boxes_at(0.0))
     ok = np.isfinite(hits.t)
     assert ok.mean() > 0.5
-    pv = (np.linalg.inv(T) @ np.c_[hits.point[ok], np.ones(ok.sum())].T)
+    pv = np.linalg.inv(T) @ np.c_[hits.point[ok], np.ones(ok.sum())].T
     y = cam.P @ _T_rect0_velo() @ pv
     u, v = y[0] / y[2], y[1] / y[2]
     vv, uu = np.divmod(np.nonzero(ok)[0], cam.width)
@@ -195,8 +231,13 @@ def test_shadow_map_agrees_with_sun_rays(scene):
     in_map = scene.shadow_at(p[:, 0], p[:, 1]) > 0
     blocked = np.zeros(p.shape[0], dtype=bool)
     for k in range(p.shape[0]):
-        t, _, _ = cast_boxes(p[k], scene.sun[None, None, :], scene.static,
-                             np.array([[i, 0, 1, 0, 1] for i in range(len(scene.static))]), 500.0)
+        t, _, _ = cast_boxes(
+            p[k],
+            scene.sun[None, None, :],
+            scene.static,
+            np.array([[i, 0, 1, 0, 1] for i in range(len(scene.static))]),
+            500.0,
+        )
         blocked[k] = np.isfinite(t[0, 0])
     assert blocked.sum() > 20 and (~blocked).sum() > 20
     assert np.mean(in_map == blocked) > 0.97
@@ -220,8 +261,9 @@ def test_render_is_deterministic_and_shadows_are_darker(scene):
     assert np.array_equal(img1, img2) and np.array_equal(mask1, mask2)
     assert set(np.unique(mask1)) <= {0, 255}
     road = (hits.kind == KIND_GROUND) & (hits.material == MAT_ROAD)
-    np.testing.assert_array_equal(mask1.ravel() == 255, road | (hits.kind == KIND_GROUND) &
-                                  (hits.material == MAT_MARKING))
+    np.testing.assert_array_equal(
+        mask1.ravel() == 255, road | (hits.kind == KIND_GROUND) & (hits.material == MAT_MARKING)
+    )
     assert np.all(np.abs(hits.d[mask1.ravel() == 255]) < scene.half_width)
     dark, lit = [], []
     for s in np.arange(40.0, 220.0, 20.0):
@@ -269,8 +311,8 @@ def test_moving_vehicles_follow_their_lanes_at_their_speed(scene):
     n0, n1 = len(b0) // 2, len(b1) // 2  # body boxes first, then the cabins
     for j in np.nonzero(both)[0]:
         i0, i1 = int(np.searchsorted(k0, j)), int(np.searchsorted(k1, j))
-        s0, d0 = scene.layout.station(b0.cx[i0:i0 + 1], b0.cy[i0:i0 + 1])
-        s1, d1 = scene.layout.station(b1.cx[i1:i1 + 1], b1.cy[i1:i1 + 1])
+        s0, d0 = scene.layout.station(b0.cx[i0 : i0 + 1], b0.cy[i0 : i0 + 1])
+        s1, d1 = scene.layout.station(b1.cx[i1 : i1 + 1], b1.cy[i1 : i1 + 1])
         assert s1[0] - s0[0] == pytest.approx(m.v[j] * (t1 - t0), abs=0.02)
         assert d0[0] == pytest.approx(m.d[j], abs=0.02) and d1[0] == pytest.approx(m.d[j], abs=0.02)
         assert b0.hx[i0] == pytest.approx(0.5 * m.length[j]) and b0.hx[n0 + i0] < b0.hx[i0]

@@ -15,10 +15,40 @@ def test_torchrun_two_processes_gloo(tmp_path):
     va = write_cache(tmp_path / "val.h5", toy_frames(2, 32, 64, seed=1))
     run = tmp_path / "run"
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "roadseg_cli.roadseg_main", "train", "--train", str(tr), "--val", str(va),
-           "--config", "paper-rgb-s", "--backbone", "hrnet_w18_small_v2", "--epochs", "1", "--batch-size", "2",
-           "--height", "32", "--width", "64", "--workers", "0", "--device", "cpu", "--quiet", "--out", str(run)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node",
+        "2",
+        "-m",
+        "roadseg_cli.roadseg_main",
+        "train",
+        "--train",
+        str(tr),
+        "--val",
+        str(va),
+        "--config",
+        "paper-rgb-s",
+        "--backbone",
+        "hrnet_w18_small_v2",
+        "--epochs",
+        "1",
+        "--batch-size",
+        "2",
+        "--height",
+        "32",
+        "--width",
+        "64",
+        "--workers",
+        "0",
+        "--device",
+        "cpu",
+        "--quiet",
+        "--out",
+        str(run),
+    ]
     p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     assert "2 process(es) on cpu" in p.stdout + p.stderr

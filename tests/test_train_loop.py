@@ -33,8 +33,10 @@ def _one_torch_thread():
 @pytest.fixture(scope="module")
 def caches(tmp_path_factory):
     d = tmp_path_factory.mktemp("caches")
-    return (write_cache(d / "train.h5", toy_frames(4, 32, 64, seed=0)),
-            write_cache(d / "val.h5", toy_frames(2, 32, 64, seed=1)))
+    return (
+        write_cache(d / "train.h5", toy_frames(4, 32, 64, seed=0)),
+        write_cache(d / "val.h5", toy_frames(2, 32, 64, seed=1)),
+    )
 
 
 def _tcfg(**kw):
@@ -45,15 +47,22 @@ def _tcfg(**kw):
 
 def test_poly_schedule_by_hand():
     assert poly_factor(0, 100) == 1.0
-    assert poly_factor(50, 100) == pytest.approx(0.5 ** 0.9)
+    assert poly_factor(50, 100) == pytest.approx(0.5**0.9)
     assert poly_factor(100, 100) == 0.0 and poly_factor(120, 100) == 0.0
 
 
 @pytest.fixture(scope="module")
 def short_run(caches, tmp_path_factory):
     run = tmp_path_factory.mktemp("short") / "run"
-    res = train(get_config("paper-rgb-s", **CFG), _tcfg(epochs=3, flip=False), [caches[0]], [caches[1]], run,
-                progress=False, log=lambda _m: None)
+    res = train(
+        get_config("paper-rgb-s", **CFG),
+        _tcfg(epochs=3, flip=False),
+        [caches[0]],
+        [caches[1]],
+        run,
+        progress=False,
+        log=lambda _m: None,
+    )
     return run, res
 
 
@@ -80,8 +89,15 @@ def test_short_run_lowers_the_loss_and_writes_checkpoints_and_metrics(caches, sh
     # poly schedule per iteration: after the last of 6 steps the lr is 0
     assert ck["optimizer"]["param_groups"][0]["lr"] == pytest.approx(0.0)
     with pytest.raises(TrainingError, match="already holds a run"):
-        train(get_config("paper-rgb-s", **CFG), _tcfg(), [caches[0]], [caches[1]], run, progress=False,
-              log=lambda _m: None)
+        train(
+            get_config("paper-rgb-s", **CFG),
+            _tcfg(),
+            [caches[0]],
+            [caches[1]],
+            run,
+            progress=False,
+            log=lambda _m: None,
+        )
 
 
 def test_resume_gives_the_same_weights_as_an_uninterrupted_run(caches, tmp_path):
@@ -94,8 +110,15 @@ def test_resume_gives_the_same_weights_as_an_uninterrupted_run(caches, tmp_path)
             raise KeyboardInterrupt  # simulated kill, right after epoch 1's checkpoint
 
     with pytest.raises(KeyboardInterrupt):
-        train(cfg, _tcfg(epochs=2), [caches[0]], [caches[1]], tmp_path / "split", progress=False,
-              log=kill_after_first_epoch)
+        train(
+            cfg,
+            _tcfg(epochs=2),
+            [caches[0]],
+            [caches[1]],
+            tmp_path / "split",
+            progress=False,
+            log=kill_after_first_epoch,
+        )
     assert load_checkpoint(tmp_path / "split" / "last.pt")["epoch"] == 1
     torch.manual_seed(12345)  # a "new process": global RNG state differs before resuming
     train(cfg, _tcfg(epochs=2), [caches[0]], [caches[1]], tmp_path / "split", resume=True, **quiet)
@@ -148,14 +171,40 @@ def test_checkpoints_load_with_weights_only_and_refuse_pickled_objects(tmp_path)
 
 
 def test_train_cli_errors_are_clear(caches, tmp_path):
-    r = CliRunner().invoke(roadseg, ["train", "--train", str(tmp_path / "nope.h5"), "--val", str(caches[1]),
-                                     "--config", "paper-rgb-s", "--out", str(tmp_path / "r")])
+    r = CliRunner().invoke(
+        roadseg,
+        [
+            "train",
+            "--train",
+            str(tmp_path / "nope.h5"),
+            "--val",
+            str(caches[1]),
+            "--config",
+            "paper-rgb-s",
+            "--out",
+            str(tmp_path / "r"),
+        ],
+    )
     assert r.exit_code != 0 and "nope.h5: cache file not found" in r.output
-    r = CliRunner().invoke(roadseg, ["train", "--train", str(caches[0]), "--val", str(caches[1]),
-                                     "--config", "paper-nothing", "--out", str(tmp_path / "r")])
+    r = CliRunner().invoke(
+        roadseg,
+        [
+            "train",
+            "--train",
+            str(caches[0]),
+            "--val",
+            str(caches[1]),
+            "--config",
+            "paper-nothing",
+            "--out",
+            str(tmp_path / "r"),
+        ],
+    )
     assert r.exit_code != 0 and "unknown configuration" in r.output
-    r = CliRunner().invoke(roadseg, ["train", "--train", str(caches[0]), "--val", str(caches[1]),
-                                     "--out", str(tmp_path / "r2"), "--resume"])
+    r = CliRunner().invoke(
+        roadseg,
+        ["train", "--train", str(caches[0]), "--val", str(caches[1]), "--out", str(tmp_path / "r2"), "--resume"],
+    )
     assert r.exit_code != 0 and "nothing to resume" in r.output
 
 

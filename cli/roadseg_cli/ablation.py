@@ -72,8 +72,12 @@ def prepare_data(out: Path, cfg: AblationConfig, log: Callable[[str], None]) -> 
     mapping = road_root / "road_mapping.txt"
     if not mapping.is_file():
         log(f"synthesising {cfg.frames_per_category} road frames per category under {data}")
-        synth_road_set(data, RoadSetConfig(train_frames=cfg.frames_per_category, test_frames=0, size=cfg.size,
-                                           seed=cfg.data_seed, overwrite=True))
+        synth_road_set(
+            data,
+            RoadSetConfig(
+                train_frames=cfg.frames_per_category, test_frames=0, size=cfg.size, seed=cfg.data_seed, overwrite=True
+            ),
+        )
     caches: dict[str, dict[str, Path]] = {}
     for mode in sorted({r[2] for r in cfg.rows}):
         caches[mode] = {}
@@ -82,8 +86,14 @@ def prepare_data(out: Path, cfg: AblationConfig, log: Callable[[str], None]) -> 
             path.parent.mkdir(parents=True, exist_ok=True)
             if not path.is_file():
                 log(f"building {path.name} ({mode} ADI, poses: {cfg.pose_source})")
-                run_road(road_root, path, split, PrepConfig(adi_mode=mode, pose_source=cfg.pose_source),
-                         raw_root=data, mapping=mapping)
+                run_road(
+                    road_root,
+                    path,
+                    split,
+                    PrepConfig(adi_mode=mode, pose_source=cfg.pose_source),
+                    raw_root=data,
+                    mapping=mapping,
+                )
             caches[mode][split] = path
     return caches
 
@@ -149,21 +159,42 @@ def run_ablation(out: str | Path, cfg: AblationConfig, log: Callable[[str], None
                 continue
             resume = (run_dir / "last.pt").is_file()
             log(f"{'resuming' if resume else 'training'} {name} (seed {seed})")
-            tcfg = TrainConfig(epochs=cfg.epochs, batch_size=cfg.batch_size, lr=cfg.lr, height=cfg.height,
-                               width=cfg.width, seed=seed, workers=cfg.workers)
-            train(get_config(name, backbone=cfg.backbone), tcfg, [caches[mode]["train"]], [caches[mode]["val"]],
-                  run_dir, resume=resume, progress=False, log=log, device="cpu")
+            tcfg = TrainConfig(
+                epochs=cfg.epochs,
+                batch_size=cfg.batch_size,
+                lr=cfg.lr,
+                height=cfg.height,
+                width=cfg.width,
+                seed=seed,
+                workers=cfg.workers,
+            )
+            train(
+                get_config(name, backbone=cfg.backbone),
+                tcfg,
+                [caches[mode]["train"]],
+                [caches[mode]["val"]],
+                run_dir,
+                resume=resume,
+                progress=False,
+                log=log,
+                device="cpu",
+            )
             ckpt = run_dir / "best.pt" if (run_dir / "best.pt").is_file() else run_dir / "last.pt"
             metrics = evaluate_row(ckpt, caches[mode]["val"], groups)
             done.write_text(json.dumps(metrics, indent=1))
             per_seed.append(metrics)
-        rows.append({"row": label, "config": name, "adi": mode, "seeds": list(cfg.seeds),
-                     "metrics": _mean_over_seeds(per_seed)})
+        rows.append(
+            {"row": label, "config": name, "adi": mode, "seeds": list(cfg.seeds), "metrics": _mean_over_seeds(per_seed)}
+        )
     runtimes = forward_seconds([r["config"] for r in rows], cfg)
     for r in rows:
         r["runtime_s"] = runtimes.get(r["config"])
-    result = {"config": {k: v for k, v in asdict(cfg).items() if k != "extra"}, "rows": rows,
-              "runtime_device": "cpu", "runtime_size": list(cfg.runtime_size)}
+    result = {
+        "config": {k: v for k, v in asdict(cfg).items() if k != "extra"},
+        "rows": rows,
+        "runtime_device": "cpu",
+        "runtime_size": list(cfg.runtime_size),
+    }
     (out / "results.json").write_text(json.dumps(result, indent=1))
     (out / "table.md").write_text(markdown_table(result))
     plot_bars(out / "bars.png", result)
@@ -192,13 +223,20 @@ def markdown_table(result: dict[str, Any]) -> str:
         dark = m.get("dark", {}).get("MaxF", float("nan"))
         bright = m.get("bright", {}).get("MaxF", float("nan"))
         rt = r.get("runtime_s")
-        lines.append(f"| {r['row']} | " + " | ".join(cells) + f" | {dark:.2f} | {bright:.2f} | "
-                     + (f"{rt:.3f}" if rt is not None else "-") + " |")
+        lines.append(
+            f"| {r['row']} | "
+            + " | ".join(cells)
+            + f" | {dark:.2f} | {bright:.2f} | "
+            + (f"{rt:.3f}" if rt is not None else "-")
+            + " |"
+        )
     c = result["config"]
     lines.append("")
-    lines.append(f"Synthetic world, {c['frames_per_category']} frames per category (70/30 split), "
-                 f"{c['backbone']}, {c['epochs']} epochs at {c['height']}x{c['width']}, seeds {c['seeds']}; "
-                 f"runtime = CPU forward at {h}x{w}, batch 1.")
+    lines.append(
+        f"Synthetic world, {c['frames_per_category']} frames per category (70/30 split), "
+        f"{c['backbone']}, {c['epochs']} epochs at {c['height']}x{c['width']}, seeds {c['seeds']}; "
+        f"runtime = CPU forward at {h}x{w}, batch 1."
+    )
     return "\n".join(lines) + "\n"
 
 

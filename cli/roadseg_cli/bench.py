@@ -131,18 +131,27 @@ def _fmt(x: Any) -> str:
 def markdown_table(results: dict[str, Any]) -> str:
     """The figures a person reads: stages, models, totals, baselines, navigation accuracy."""
     m = results["machine"]
-    lines = [f"Machine: {m['cpu']}, {m['cores']} cores, torch {m['torch']} ({m['torch_threads']} threads)"
-             + (f", GPU {m['gpu']}" if m.get("gpu") else ", no GPU"), ""]
+    lines = [
+        f"Machine: {m['cpu']}, {m['cores']} cores, torch {m['torch']} ({m['torch_threads']} threads)"
+        + (f", GPU {m['gpu']}" if m.get("gpu") else ", no GPU"),
+        "",
+    ]
     lines += ["| preprocessing stage | time per frame |", "|---|---|"]
     lines += [f"| {k} | {_fmt(v)} |" for k, v in results["stages"].items()]
-    lines += ["", "| configuration | " + " | ".join(sorted({d for v in results["models"].values() for d in v}))
-              + " | total per frame (prep + model) |", "|---|---|---|" + ("---|" if m.get("gpu") else "")]
+    lines += [
+        "",
+        "| configuration | "
+        + " | ".join(sorted({d for v in results["models"].values() for d in v}))
+        + " | total per frame (prep + model) |",
+        "|---|---|---|" + ("---|" if m.get("gpu") else ""),
+    ]
     for name, per in results["models"].items():
         cells = " | ".join(_fmt(per[d]) for d in sorted(per))
         lines.append(f"| {name} | {cells} | {_fmt(results['total_per_frame_s'][name])} |")
     lines += ["", "| baseline / ratio | value |", "|---|---|"]
-    lines += [f"| {k} | {v:.3g} |" if isinstance(v, float) else f"| {k} | {v} |"
-              for k, v in results["baselines"].items()]
+    lines += [
+        f"| {k} | {v:.3g} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in results["baselines"].items()
+    ]
     nav_table = results["navigation"].get("table_md")
     if nav_table:
         lines += ["", nav_table]

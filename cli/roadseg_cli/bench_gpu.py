@@ -42,8 +42,9 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def model_figures(name: str, backbone: str, size: tuple[int, int], device: str, runs: int, batch: int,
-                  compile_it: bool) -> dict[str, Any]:
+def model_figures(
+    name: str, backbone: str, size: tuple[int, int], device: str, runs: int, batch: int, compile_it: bool
+) -> dict[str, Any]:
     """Engines at batch 1, throughput and peak memory at ``batch``, one AMP training step."""
     import torch
     from roadseg_model.fast_inference import bf16_supported, compare_outputs, make_engine
@@ -83,10 +84,12 @@ def model_figures(name: str, backbone: str, size: tuple[int, int], device: str, 
     model.train()
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     xt = torch.randn(2, 3, h, w, device=device)
-    targets = {"label": torch.randint(0, 2, (2, h, w), device=device),
-               "depth": torch.rand(2, 1, h, w, device=device) * 50,
-               "normals": torch.nn.functional.normalize(torch.randn(2, 3, h, w, device=device), dim=1),
-               "normals_valid": torch.ones(2, 1, h, w, dtype=torch.bool, device=device)}
+    targets = {
+        "label": torch.randint(0, 2, (2, h, w), device=device),
+        "depth": torch.rand(2, 1, h, w, device=device) * 50,
+        "normals": torch.nn.functional.normalize(torch.randn(2, 3, h, w, device=device), dim=1),
+        "normals_valid": torch.ones(2, 1, h, w, dtype=torch.bool, device=device),
+    }
 
     def step() -> None:
         opt.zero_grad(set_to_none=True)
@@ -129,8 +132,7 @@ def ddp_step(backbone: str, size: tuple[int, int], device: str) -> dict[str, Any
         dist.destroy_process_group()
 
 
-def predict_drive(tmp: Path, device: str, frames: int, size_kind: str, backbone: str, h: int, w: int
-                  ) -> dict[str, Any]:
+def predict_drive(tmp: Path, device: str, frames: int, size_kind: str, backbone: str, h: int, w: int) -> dict[str, Any]:
     """`roadseg predict --drive` on a synthetic drive with a freshly built checkpoint: seconds per frame."""
     import subprocess
 
@@ -140,24 +142,61 @@ def predict_drive(tmp: Path, device: str, frames: int, size_kind: str, backbone:
     from roadseg_model.training.checkpoint import model_checkpoint, save_atomic
 
     py = sys.executable
-    synth = subprocess.run([py, "-m", "roadseg_cli.adi_prep_main", "synth", "--out", str(tmp / "synth"), "--frames",
-                            str(frames), "--size", size_kind], capture_output=True, text=True, check=True)
+    synth = subprocess.run(
+        [
+            py,
+            "-m",
+            "roadseg_cli.adi_prep_main",
+            "synth",
+            "--out",
+            str(tmp / "synth"),
+            "--frames",
+            str(frames),
+            "--size",
+            size_kind,
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     drive = synth.stdout.strip().splitlines()[-1]
     cfg = get_config("paper-fusion-sd-n", backbone=backbone)
-    conf = {"model": cfg.to_dict(), "train": {"height": h, "width": w},
-            "adi_norm": AdiNorm((0.1,) * 3, (0.2,) * 3).to_dict(),
-            "preprocessing": {"adi_mode": "temporal", "pose_source": "groundtruth", "lidar_modality": "adi"}}
+    conf = {
+        "model": cfg.to_dict(),
+        "train": {"height": h, "width": w},
+        "adi_norm": AdiNorm((0.1,) * 3, (0.2,) * 3).to_dict(),
+        "preprocessing": {"adi_mode": "temporal", "pose_source": "groundtruth", "lidar_modality": "adi"},
+    }
     ck = save_atomic(model_checkpoint(build_model(cfg), conf), tmp / "model.pt")
     t0 = time.perf_counter()
-    res = subprocess.run([py, "-m", "roadseg_cli.roadseg_main", "predict", "--ckpt", str(ck), "--drive", drive,
-                          "--out", str(tmp / "pred"), "--device", "cuda" if device.startswith("cuda") else "cpu"],
-                         capture_output=True, text=True)
+    res = subprocess.run(
+        [
+            py,
+            "-m",
+            "roadseg_cli.roadseg_main",
+            "predict",
+            "--ckpt",
+            str(ck),
+            "--drive",
+            drive,
+            "--out",
+            str(tmp / "pred"),
+            "--device",
+            "cuda" if device.startswith("cuda") else "cpu",
+        ],
+        capture_output=True,
+        text=True,
+    )
     wall = time.perf_counter() - t0
     if res.returncode != 0:
         return {"error": (res.stdout + res.stderr)[-500:]}
     del torch
-    return {"frames": frames, "wall_s": wall, "s_per_frame_incl_start": wall / frames,
-            "report": res.stdout.strip().splitlines()[-1]}
+    return {
+        "frames": frames,
+        "wall_s": wall,
+        "s_per_frame_incl_start": wall / frames,
+        "report": res.stdout.strip().splitlines()[-1],
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -180,40 +219,64 @@ def main(argv: list[str] | None = None) -> int:
 
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     size = (args.height, args.width)
-    res: dict[str, Any] = {"device": device, "torch": torch.__version__, "size": list(size),
-                           "backbone": args.backbone, "models": {}}
+    res: dict[str, Any] = {
+        "device": device,
+        "torch": torch.__version__,
+        "size": list(size),
+        "backbone": args.backbone,
+        "models": {},
+    }
     if device.startswith("cuda"):
         res["gpu"] = torch.cuda.get_device_name(0)
     t_all = time.perf_counter()
     configs = [c for c in args.configs.split(",") if c]
     for name in configs:
         t0 = time.perf_counter()
-        res["models"][name] = model_figures(name, args.backbone, size, device, args.runs, args.batch,
-                                            compile_it=device.startswith("cuda") and name == configs[-1])
-        print(f"{name}: {json.dumps(res['models'][name]['engines'])[:300]} ({time.perf_counter() - t0:.0f} s)",
-              flush=True)
+        res["models"][name] = model_figures(
+            name,
+            args.backbone,
+            size,
+            device,
+            args.runs,
+            args.batch,
+            compile_it=device.startswith("cuda") and name == configs[-1],
+        )
+        print(
+            f"{name}: {json.dumps(res['models'][name]['engines'])[:300]} ({time.perf_counter() - t0:.0f} s)", flush=True
+        )
     res["ddp"] = ddp_step(args.backbone, size, device)
     with tempfile.TemporaryDirectory() as tmp:
-        res["predict_drive"] = predict_drive(Path(tmp), device, args.drive_frames, args.drive_size, args.backbone,
-                                             *size)
+        res["predict_drive"] = predict_drive(
+            Path(tmp), device, args.drive_frames, args.drive_size, args.backbone, *size
+        )
     res["total_s"] = time.perf_counter() - t_all
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "gpu.json").write_text(json.dumps(res, indent=1))
-    lines = [f"# GPU benchmark: {res.get('gpu', device)}, torch {res['torch']}, {args.backbone} {size[0]}x{size[1]}",
-             "", "| configuration | engine | batch-1 ms | max prob diff | agreement |", "|---|---|---|---|---|"]
+    lines = [
+        f"# GPU benchmark: {res.get('gpu', device)}, torch {res['torch']}, {args.backbone} {size[0]}x{size[1]}",
+        "",
+        "| configuration | engine | batch-1 ms | max prob diff | agreement |",
+        "|---|---|---|---|---|",
+    ]
     for name, m in res["models"].items():
         for eng, e in m["engines"].items():
             if "batch1_s" in e:
-                lines.append(f"| {name} | {eng} | {e['batch1_s'] * 1e3:.1f} | {e['max_abs_prob_diff']:.2e} | "
-                             f"{e['threshold_agreement']:.4f} |")
+                lines.append(
+                    f"| {name} | {eng} | {e['batch1_s'] * 1e3:.1f} | {e['max_abs_prob_diff']:.2e} | "
+                    f"{e['threshold_agreement']:.4f} |"
+                )
             else:
                 lines.append(f"| {name} | {eng} | skipped: {e.get('skipped', '')[:60]} | | |")
     lines += ["", "| configuration | batch throughput (frames/s) | train step (s) |", "|---|---|---|"]
     for name, m in res["models"].items():
         lines.append(f"| {name} | {m[f'batch{args.batch}_frames_per_s']:.2f} | {m['train_step_s']:.3f} |")
-    lines += ["", f"DDP ({res['ddp']['backend']}, 1 process): {res['ddp']['step_s']:.3f} s per step",
-              f"predict --drive: {json.dumps(res['predict_drive'])}", f"total {res['total_s']:.0f} s"]
+    lines += [
+        "",
+        f"DDP ({res['ddp']['backend']}, 1 process): {res['ddp']['step_s']:.3f} s per step",
+        f"predict --drive: {json.dumps(res['predict_drive'])}",
+        f"total {res['total_s']:.0f} s",
+    ]
     (out / "gpu.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

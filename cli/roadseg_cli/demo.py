@@ -44,8 +44,13 @@ def _tool(name: str) -> str:
 
 
 @click.command()
-@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/demo"), show_default=True,
-              help="Folder for everything the demo writes.")
+@click.option(
+    "--out",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("runs/demo"),
+    show_default=True,
+    help="Folder for everything the demo writes.",
+)
 @click.option("--frames", default=60, show_default=True, help="Scans in the synthetic raw drive.")
 @click.option("--road-frames", default=24, show_default=True, help="Road-benchmark frames per category.")
 @click.option("--epochs", default=6, show_default=True, help="Training epochs of the small model.")
@@ -59,9 +64,25 @@ def main(out: Path, frames: int, road_frames: int, epochs: int, seed: int) -> No
     adi, roadseg = _tool("adi-prep"), _tool("roadseg")
     t0 = time.perf_counter()
 
-    printed = _run("1. synthesise a KITTI-format drive and a road-benchmark set",
-                   [adi, "synth", "--out", str(data), "--frames", str(frames), "--seed", str(seed),
-                    "--size", "small", "--road", "--road-frames", str(road_frames)], log)
+    printed = _run(
+        "1. synthesise a KITTI-format drive and a road-benchmark set",
+        [
+            adi,
+            "synth",
+            "--out",
+            str(data),
+            "--frames",
+            str(frames),
+            "--seed",
+            str(seed),
+            "--size",
+            "small",
+            "--road",
+            "--road-frames",
+            str(road_frames),
+        ],
+        log,
+    )
     drive = Path(printed.strip().splitlines()[-1].strip())
     road_root = data / "data_road"
     mapping = road_root / "road_mapping.txt"
@@ -71,46 +92,119 @@ def main(out: Path, frames: int, road_frames: int, epochs: int, seed: int) -> No
 
     poses = out / "poses_smoother.txt"
     report = out / "pose_report"
-    _run("3. INS/GNSS filter + RTS smoother poses, report against ground truth",
-         [adi, "poses", "--drive", str(drive), "--out", str(poses), "--source", "smoother", "--report", str(report)],
-         log)
+    _run(
+        "3. INS/GNSS filter + RTS smoother poses, report against ground truth",
+        [adi, "poses", "--drive", str(drive), "--out", str(poses), "--source", "smoother", "--report", str(report)],
+        log,
+    )
 
     caches = out / "caches"
     caches.mkdir(exist_ok=True)
     drive_cache = caches / "drive.h5"
-    _run("4. preprocess the raw drive (3-channel ADI, depth, normals)",
-         [adi, "kitti", "--drive", str(drive), "--out", str(drive_cache), "--overwrite"], log)
+    _run(
+        "4. preprocess the raw drive (3-channel ADI, depth, normals)",
+        [adi, "kitti", "--drive", str(drive), "--out", str(drive_cache), "--overwrite"],
+        log,
+    )
     split_caches = {}
     for split in ("train", "val"):
         split_caches[split] = caches / f"road_{split}.h5"
-        _run(f"5. road benchmark {split} cache (3-channel ADIs through the road-to-raw mapping)",
-             [adi, "road", "--road-root", str(road_root), "--out", str(split_caches[split]), "--split", split,
-              "--raw-root", str(data), "--mapping", str(mapping), "--overwrite"], log)
+        _run(
+            f"5. road benchmark {split} cache (3-channel ADIs through the road-to-raw mapping)",
+            [
+                adi,
+                "road",
+                "--road-root",
+                str(road_root),
+                "--out",
+                str(split_caches[split]),
+                "--split",
+                split,
+                "--raw-root",
+                str(data),
+                "--mapping",
+                str(mapping),
+                "--overwrite",
+            ],
+            log,
+        )
     _run("   inspect a cache", [adi, "inspect", str(split_caches["train"])], log)
 
     run_dir = out / "run"
-    _run("6. train paper-fusion-sd-n (HRNet-W18-Small-v2, reduced size)",
-         [roadseg, "train", "--train", str(split_caches["train"]), "--val", str(split_caches["val"]),
-          "--config", "paper-fusion-sd-n", "--backbone", "hrnet_w18_small_v2", "--epochs", str(epochs),
-          "--batch-size", "4", "--lr", "5e-4", "--height", "96", "--width", "320", "--seed", str(seed),
-          "--out", str(run_dir)], log)
+    _run(
+        "6. train paper-fusion-sd-n (HRNet-W18-Small-v2, reduced size)",
+        [
+            roadseg,
+            "train",
+            "--train",
+            str(split_caches["train"]),
+            "--val",
+            str(split_caches["val"]),
+            "--config",
+            "paper-fusion-sd-n",
+            "--backbone",
+            "hrnet_w18_small_v2",
+            "--epochs",
+            str(epochs),
+            "--batch-size",
+            "4",
+            "--lr",
+            "5e-4",
+            "--height",
+            "96",
+            "--width",
+            "320",
+            "--seed",
+            str(seed),
+            "--out",
+            str(run_dir),
+        ],
+        log,
+    )
     ckpt = run_dir / "best.pt"
     metrics_json = out / "eval.json"
-    _run("7. evaluate with the KITTI devkit metrics (perspective and bird's-eye view)",
-         [roadseg, "eval", "--ckpt", str(ckpt), "--data", str(split_caches["val"]), "--bev",
-          "--json", str(metrics_json)], log)
+    _run(
+        "7. evaluate with the KITTI devkit metrics (perspective and bird's-eye view)",
+        [
+            roadseg,
+            "eval",
+            "--ckpt",
+            str(ckpt),
+            "--data",
+            str(split_caches["val"]),
+            "--bev",
+            "--json",
+            str(metrics_json),
+        ],
+        log,
+    )
     pred = out / "predictions"
-    _run("8. predict: road probabilities, BEV, depth and overlays",
-         [roadseg, "predict", "--ckpt", str(ckpt), "--data", str(split_caches["val"]), "--out", str(pred)], log)
+    _run(
+        "8. predict: road probabilities, BEV, depth and overlays",
+        [roadseg, "predict", "--ckpt", str(ckpt), "--data", str(split_caches["val"]), "--out", str(pred)],
+        log,
+    )
     pngs = out / "cache_png"
-    _run("9. pictures of the cache (ADI, depth, normals)",
-         [adi, "export-png", str(split_caches["val"]), "--out", str(pngs)], log)
+    _run(
+        "9. pictures of the cache (ADI, depth, normals)",
+        [adi, "export-png", str(split_caches["val"]), "--out", str(pngs)],
+        log,
+    )
 
     click.secho(f"\nDemo finished in {time.perf_counter() - t0:.0f} s. Outputs:", bold=True)
-    for label, path in [("synthetic drive", drive), ("road set + mapping", road_root), ("poses", poses),
-                        ("pose report", report), ("caches", caches), ("checkpoint", ckpt),
-                        ("training curves", run_dir / "curves.png"), ("metrics (JSON)", metrics_json),
-                        ("predictions and overlays", pred), ("cache pictures", pngs), ("log", log)]:
+    for label, path in [
+        ("synthetic drive", drive),
+        ("road set + mapping", road_root),
+        ("poses", poses),
+        ("pose report", report),
+        ("caches", caches),
+        ("checkpoint", ckpt),
+        ("training curves", run_dir / "curves.png"),
+        ("metrics (JSON)", metrics_json),
+        ("predictions and overlays", pred),
+        ("cache pictures", pngs),
+        ("log", log),
+    ]:
         click.echo(f"  {label:26s} {path}")
 
 

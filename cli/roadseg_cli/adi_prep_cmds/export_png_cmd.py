@@ -14,8 +14,9 @@ from roadseg_cli.options import POSITIVE, check_output
 @click.argument("cache", type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Output folder.")
 @click.option("--frames", default=None, metavar="A:B", help="Frame positions A..B-1 of the cache (default all).")
-@click.option("--max-depth", type=POSITIVE, default=80.0, show_default=True,
-              help="Depth (m) at the end of the colormap.")
+@click.option(
+    "--max-depth", type=POSITIVE, default=80.0, show_default=True, help="Depth (m) at the end of the colormap."
+)
 def export_png(cache: Path, out: Path, frames: str | None, max_depth: float) -> None:
     """Write, for each frame: <frame>_adi.png (channels t, t-1, t-2 as R, G, B, points drawn 3x3, stretched so
     that the 99th percentile is white, with a legend), <frame>_adi_channels.png (each channel in the turbo

@@ -101,17 +101,26 @@ def describe_path(path: Path, camera: int = 2) -> tuple[str, int]:
         raise click.ClickException(str(exc)) from None
     raise click.ClickException(
         f"{path}: not a raw drive (oxts/, velodyne_points/ or image_0x/), a raw date folder, a road benchmark folder "
-        "(training/ or testing/ with image_2/) or an HDF5 cache")
+        "(training/ or testing/ with image_2/) or an HDF5 cache"
+    )
 
 
 @click.command("inspect")
 @click.argument("path", type=click.Path(path_type=Path))
-@click.option("--camera", type=click.IntRange(0, 3), default=2, show_default=True,
-              help="Camera whose images and calibration a raw drive summary uses.")
+@click.option(
+    "--camera",
+    type=click.IntRange(0, 3),
+    default=2,
+    show_default=True,
+    help="Camera whose images and calibration a raw drive summary uses.",
+)
 @click.option("--strict", is_flag=True, help="Exit with status 1 when problems are found.")
-@click.option("--verify", is_flag=True,
-              help="Caches: read every chunk (each frame's Fletcher-32 checksum) and list the damaged frames; "
-                   "exit 1 when any is damaged.")
+@click.option(
+    "--verify",
+    is_flag=True,
+    help="Caches: read every chunk (each frame's Fletcher-32 checksum) and list the damaged frames; "
+    "exit 1 when any is damaged.",
+)
 def inspect(path: Path, camera: int, strict: bool, verify: bool) -> None:
     """Summarise PATH: a KITTI raw drive (frames per sensor, time span and rates, distance travelled from OXTS,
     calibration, extract drive, ground truth, problems), a raw date folder (its drives), a data_road folder or one
@@ -143,5 +152,7 @@ def _verify(path: Path) -> None:
     click.echo(f"verify: {len(frames)} of {n} frames damaged: rows " + ", ".join(str(i) for i in frames[:30]))
     for name, i, err in bad[:50]:
         click.echo(f"  {name} frame row {i}: {err}")
-    raise click.ClickException(f"{path}: {len(frames)} damaged frame(s); re-create the cache (adi-prep kitti/road "
-                               "--overwrite) or restore it from a copy")
+    raise click.ClickException(
+        f"{path}: {len(frames)} damaged frame(s); re-create the cache (adi-prep kitti/road "
+        "--overwrite) or restore it from a copy"
+    )

@@ -18,59 +18,118 @@ def adi_options(f: Callable) -> Callable:
     """The ADI parameter options shared by `kitti` and `road`."""
     d = AdiParams()
     opts = [
-        click.option("--adi", "adi_mode", type=click.Choice(ADI_MODES), default="temporal", show_default=True,
-                     help="temporal: channels = scans t, t-1, t-2 in frame t; standard: the single-scan ADI in all "
-                          "three channels; plard: PLARD's published recipe."),
-        click.option("--pose-source", type=click.Choice(POSE_SOURCES), default="smoother", show_default=True,
-                     help="Poses registering t-1, t-2 into frame t: INS/GNSS smoother, filter, the OXTS solution, or "
-                          "the synthetic drives' groundtruth/poses_imu.txt."),
-        click.option("--window", default=f"{d.window_h}x{d.window_w}", show_default=True,
-                     help="ADI window HxW in pixels (odd)."),
-        click.option("--max-3d-dist", type=NON_NEGATIVE, default=d.max_3d_dist_m, show_default=True,
-                     help="3-D closeness threshold (m), constant part."),
-        click.option("--max-3d-dist-rel", type=NON_NEGATIVE, default=d.max_3d_dist_rel, show_default=True,
-                     help="3-D closeness threshold, part proportional to the range."),
-        click.option("--adi-scale", type=POSITIVE, default=d.scale_m_per_px, show_default=True,
-                     help="V (m/px) that maps to 1 (values above saturate)."),
-        click.option("--timestamp-fallback", type=click.Choice(["none", "oxts"]), default="none", show_default=True,
-                     help="A bad velodyne_points/timestamps.txt (garbled, repeated, backwards, wrong count) stops the "
-                          "run; 'oxts' takes the synced OXTS stamps as scan times instead (recorded in the cache's "
-                          "params and problems). A missing file always falls back to them, reported."),
-        click.option("--workers", type=click.IntRange(1), default=1, show_default=True,
-                     help="Worker processes computing frames (the parent writes)."),
-        click.option("--shard", default=None, metavar="I/N",
-                     help="Only frames k with k mod N == I (k = the frame's position in the drive for `kitti`, in "
-                          "the split for `road`), for a cluster array job; one cache per shard."),
-        click.option("--skip-bad", is_flag=True,
-                     help="Report unreadable frames and leave them out instead of stopping."),
-        click.option("--compression", type=click.Choice(["lzf", "gzip", "none"]), default="lzf", show_default=True,
-                     help="HDF5 filter per frame chunk: lzf (fast, ~2 MB per KITTI frame), gzip (level 4, ~25 % "
-                          "smaller, slower), none (~10 MB per frame)."),
-        click.option("--overwrite", is_flag=True,
-                     help="Replace an existing cache (or partial cache) written with other parameters."),
+        click.option(
+            "--adi",
+            "adi_mode",
+            type=click.Choice(ADI_MODES),
+            default="temporal",
+            show_default=True,
+            help="temporal: channels = scans t, t-1, t-2 in frame t; standard: the single-scan ADI in all "
+            "three channels; plard: PLARD's published recipe.",
+        ),
+        click.option(
+            "--pose-source",
+            type=click.Choice(POSE_SOURCES),
+            default="smoother",
+            show_default=True,
+            help="Poses registering t-1, t-2 into frame t: INS/GNSS smoother, filter, the OXTS solution, or "
+            "the synthetic drives' groundtruth/poses_imu.txt.",
+        ),
+        click.option(
+            "--window", default=f"{d.window_h}x{d.window_w}", show_default=True, help="ADI window HxW in pixels (odd)."
+        ),
+        click.option(
+            "--max-3d-dist",
+            type=NON_NEGATIVE,
+            default=d.max_3d_dist_m,
+            show_default=True,
+            help="3-D closeness threshold (m), constant part.",
+        ),
+        click.option(
+            "--max-3d-dist-rel",
+            type=NON_NEGATIVE,
+            default=d.max_3d_dist_rel,
+            show_default=True,
+            help="3-D closeness threshold, part proportional to the range.",
+        ),
+        click.option(
+            "--adi-scale",
+            type=POSITIVE,
+            default=d.scale_m_per_px,
+            show_default=True,
+            help="V (m/px) that maps to 1 (values above saturate).",
+        ),
+        click.option(
+            "--timestamp-fallback",
+            type=click.Choice(["none", "oxts"]),
+            default="none",
+            show_default=True,
+            help="A bad velodyne_points/timestamps.txt (garbled, repeated, backwards, wrong count) stops the "
+            "run; 'oxts' takes the synced OXTS stamps as scan times instead (recorded in the cache's "
+            "params and problems). A missing file always falls back to them, reported.",
+        ),
+        click.option(
+            "--workers",
+            type=click.IntRange(1),
+            default=1,
+            show_default=True,
+            help="Worker processes computing frames (the parent writes).",
+        ),
+        click.option(
+            "--shard",
+            default=None,
+            metavar="I/N",
+            help="Only frames k with k mod N == I (k = the frame's position in the drive for `kitti`, in "
+            "the split for `road`), for a cluster array job; one cache per shard.",
+        ),
+        click.option(
+            "--skip-bad", is_flag=True, help="Report unreadable frames and leave them out instead of stopping."
+        ),
+        click.option(
+            "--compression",
+            type=click.Choice(["lzf", "gzip", "none"]),
+            default="lzf",
+            show_default=True,
+            help="HDF5 filter per frame chunk: lzf (fast, ~2 MB per KITTI frame), gzip (level 4, ~25 % "
+            "smaller, slower), none (~10 MB per frame).",
+        ),
+        click.option(
+            "--overwrite",
+            is_flag=True,
+            help="Replace an existing cache (or partial cache) written with other parameters.",
+        ),
     ]
     for opt in reversed(opts):
         f = opt(f)
     return f
 
 
-def make_config(adi_mode: str, pose_source: str, window: str, max_3d_dist: float, max_3d_dist_rel: float,
-                adi_scale: float, timestamp_fallback: str = "none") -> PrepConfig:
+def make_config(
+    adi_mode: str,
+    pose_source: str,
+    window: str,
+    max_3d_dist: float,
+    max_3d_dist_rel: float,
+    adi_scale: float,
+    timestamp_fallback: str = "none",
+) -> PrepConfig:
     """PrepConfig from the command-line options (bad values -> click.BadParameter)."""
     try:
         h, w = (int(x) for x in window.lower().split("x"))
-        adi = AdiParams(window_h=h, window_w=w, max_3d_dist_m=max_3d_dist, max_3d_dist_rel=max_3d_dist_rel,
-                        scale_m_per_px=adi_scale)
+        adi = AdiParams(
+            window_h=h, window_w=w, max_3d_dist_m=max_3d_dist, max_3d_dist_rel=max_3d_dist_rel, scale_m_per_px=adi_scale
+        )
     except ValueError as exc:
-        raise click.BadParameter(f"{window!r}: {exc}" if "window" in str(exc) or "x" in window else str(exc),
-                                 param_hint="--window/--max-3d-dist/--adi-scale") from None
+        raise click.BadParameter(
+            f"{window!r}: {exc}" if "window" in str(exc) or "x" in window else str(exc),
+            param_hint="--window/--max-3d-dist/--adi-scale",
+        ) from None
     return PrepConfig(adi_mode=adi_mode, pose_source=pose_source, adi=adi, timestamp_fallback=timestamp_fallback)
 
 
 def progress_factory(label: str) -> Callable[[int], object]:
     """A click progress bar of ``n`` frames (to stderr)."""
-    return lambda n: click.progressbar(length=n, label=label, file=sys.stderr,
-                                       show_pos=True, show_eta=True)
+    return lambda n: click.progressbar(length=n, label=label, file=sys.stderr, show_pos=True, show_eta=True)
 
 
 def run_and_report(fn: Callable, out: Path, **kwargs) -> None:
@@ -82,26 +141,44 @@ def run_and_report(fn: Callable, out: Path, **kwargs) -> None:
         summary = fn(out=out, **kwargs)
     except (CacheError, KittiFormatError) as exc:
         part = partial_path(out)
-        hint = (f"\nframes written so far are kept in {part}; rerun the same command to resume"
-                if part.exists() else "")
+        hint = f"\nframes written so far are kept in {part}; rerun the same command to resume" if part.exists() else ""
         raise click.ClickException(f"{exc}{hint}") from None
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
     except KeyboardInterrupt:
-        raise click.ClickException(f"interrupted: frames written so far are kept in {partial_path(out)}; rerun the "
-                                   "same command to resume") from None
+        raise click.ClickException(
+            f"interrupted: frames written so far are kept in {partial_path(out)}; rerun the same command to resume"
+        ) from None
     click.echo(summary.text())
 
 
 @click.command("kitti")
-@click.option("--drive", type=click.Path(file_okay=False, path_type=Path), required=True,
-              help="Raw drive folder (…/<date>/<date>_drive_NNNN_sync, calibration files in its parent).")
+@click.option(
+    "--drive",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="Raw drive folder (…/<date>/<date>_drive_NNNN_sync, calibration files in its parent).",
+)
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="Cache file (.h5).")
 @click.option("--frames", default=None, metavar="A:B", help="Frame positions A..B-1 (Python slice; default all).")
 @adi_options
-def kitti(drive: Path, out: Path, frames: str | None, adi_mode: str, pose_source: str, window: str,
-          max_3d_dist: float, max_3d_dist_rel: float, adi_scale: float, timestamp_fallback: str, workers: int,
-          shard: str | None, skip_bad: bool, compression: str, overwrite: bool) -> None:
+def kitti(
+    drive: Path,
+    out: Path,
+    frames: str | None,
+    adi_mode: str,
+    pose_source: str,
+    window: str,
+    max_3d_dist: float,
+    max_3d_dist_rel: float,
+    adi_scale: float,
+    timestamp_fallback: str,
+    workers: int,
+    shard: str | None,
+    skip_bad: bool,
+    compression: str,
+    overwrite: bool,
+) -> None:
     """Preprocess a raw KITTI drive into an HDF5 cache: RGB, 3-channel ADI, depth, normals, labels, poses.
 
     The cache is written to OUT.partial and renamed to OUT when complete; an interrupted run is resumed by
@@ -112,6 +189,16 @@ def kitti(drive: Path, out: Path, frames: str | None, adi_mode: str, pose_source
 
     check_output(out)
     config = make_config(adi_mode, pose_source, window, max_3d_dist, max_3d_dist_rel, adi_scale, timestamp_fallback)
-    run_and_report(run_kitti, out, drive_path=drive, config=config, frames=frames, shard=shard, workers=workers,
-                   skip_bad=skip_bad, overwrite=overwrite, progress=progress_factory("frames"),
-                   compression="" if compression == "none" else compression)
+    run_and_report(
+        run_kitti,
+        out,
+        drive_path=drive,
+        config=config,
+        frames=frames,
+        shard=shard,
+        workers=workers,
+        skip_bad=skip_bad,
+        overwrite=overwrite,
+        progress=progress_factory("frames"),
+        compression="" if compression == "none" else compression,
+    )

@@ -22,25 +22,62 @@ def _progress(label: str, total: int):
 
 
 @click.command("match-road")
-@click.option("--road-root", type=click.Path(file_okay=False, path_type=Path), required=True,
-              help="The data_road folder (training/, testing/ with image_2/ and calib/).")
-@click.option("--velodyne-root", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="The data_road_velodyne folder (<split>/velodyne/<frame>.bin); default: data_road/<split>/velodyne "
-                   "or data_road_velodyne beside data_road. Scans are the strongest evidence.")
-@click.option("--raw-root", type=click.Path(file_okay=False, path_type=Path), required=True,
-              help="Root of the raw drives: <date>/calib_*.txt and <date>/<date>_drive_NNNN_sync/image_02, "
-                   "velodyne_points (the same root as `adi-prep road --raw-root`).")
-@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True,
-              help="Mapping file to write (for `adi-prep road --mapping`), with the evidence as '#' comments.")
-@click.option("--workers", type=click.IntRange(1), default=1, show_default=True,
-              help="Worker processes for indexing raw frames and verifying candidates.")
-@click.option("--index-cache", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Index cache (.npz, keyed by file path, size and mtime) [default: OUT.index.npz]; a second run "
-                   "reads only the raw files that changed.")
-@click.option("--min-score", type=click.FloatRange(0.0, 1.0), default=0.98, show_default=True,
-              help="Full-image NCC a match needs when no Velodyne scan agrees.")
-def match_road(road_root: Path, velodyne_root: Path | None, raw_root: Path, out: Path, workers: int,
-               index_cache: Path | None, min_score: float) -> None:
+@click.option(
+    "--road-root",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="The data_road folder (training/, testing/ with image_2/ and calib/).",
+)
+@click.option(
+    "--velodyne-root",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=None,
+    help="The data_road_velodyne folder (<split>/velodyne/<frame>.bin); default: data_road/<split>/velodyne "
+    "or data_road_velodyne beside data_road. Scans are the strongest evidence.",
+)
+@click.option(
+    "--raw-root",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="Root of the raw drives: <date>/calib_*.txt and <date>/<date>_drive_NNNN_sync/image_02, "
+    "velodyne_points (the same root as `adi-prep road --raw-root`).",
+)
+@click.option(
+    "--out",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    help="Mapping file to write (for `adi-prep road --mapping`), with the evidence as '#' comments.",
+)
+@click.option(
+    "--workers",
+    type=click.IntRange(1),
+    default=1,
+    show_default=True,
+    help="Worker processes for indexing raw frames and verifying candidates.",
+)
+@click.option(
+    "--index-cache",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Index cache (.npz, keyed by file path, size and mtime) [default: OUT.index.npz]; a second run "
+    "reads only the raw files that changed.",
+)
+@click.option(
+    "--min-score",
+    type=click.FloatRange(0.0, 1.0),
+    default=0.98,
+    show_default=True,
+    help="Full-image NCC a match needs when no Velodyne scan agrees.",
+)
+def match_road(
+    road_root: Path,
+    velodyne_root: Path | None,
+    raw_root: Path,
+    out: Path,
+    workers: int,
+    index_cache: Path | None,
+    min_score: float,
+) -> None:
     """Find, for every road-benchmark frame (training and testing), the raw drive and frame it was taken from.
 
     Evidence, strongest first: an identical Velodyne scan (byte hash, else the same points after float
@@ -60,10 +97,14 @@ def match_road(road_root: Path, velodyne_root: Path | None, raw_root: Path, out:
     cache = index_cache if index_cache is not None else out.with_name(out.name + ".index.npz")
     cfg = MatchConfig(min_score=min_score)
     try:
-        report = match_road(road_root, raw_root, velodyne_root, cfg=cfg, workers=workers, cache_path=cache,
-                            progress=_progress)
-        header = [f"adi-prep match-road --road-root {road_root} --raw-root {raw_root}"
-                  + (f" --velodyne-root {velodyne_root}" if velodyne_root else "") + f" --min-score {min_score:g}"]
+        report = match_road(
+            road_root, raw_root, velodyne_root, cfg=cfg, workers=workers, cache_path=cache, progress=_progress
+        )
+        header = [
+            f"adi-prep match-road --road-root {road_root} --raw-root {raw_root}"
+            + (f" --velodyne-root {velodyne_root}" if velodyne_root else "")
+            + f" --min-score {min_score:g}"
+        ]
         write_match_file(out, report, header)
     except (KittiFormatError, OSError) as exc:
         raise click.ClickException(str(exc)) from None
@@ -81,6 +122,8 @@ def match_road(road_root: Path, velodyne_root: Path | None, raw_root: Path, out:
         if m.verdict != "matched":
             click.echo(f"{m.comment()}", err=True)
     st = report.index
-    click.echo(f"index: {st.images} raw images ({st.images_cached} from {cache}), {st.scans} raw scans "
-               f"({st.scans_hashed} of a road scan's size hashed, {st.scans_hash_cached} from the cache)")
+    click.echo(
+        f"index: {st.images} raw images ({st.images_cached} from {cache}), {st.scans} raw scans "
+        f"({st.scans_hashed} of a road scan's size hashed, {st.scans_hash_cached} from the cache)"
+    )
     click.echo(f"{report.summary()}; mapping written to {out} ({report.timings['total_s']:.1f} s)")

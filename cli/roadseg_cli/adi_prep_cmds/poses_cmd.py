@@ -23,31 +23,85 @@ def _write_atomic(path: Path, write) -> None:
 
 
 @click.command("poses")
-@click.option("--drive", "drive_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
-              help="Raw drive folder (<date>/<date>_drive_NNNN_sync); its _extract sibling is used when present.")
-@click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
-              help="Poses text file: one line per scan, row-major 3x4 T_world<-imu, world = ENU at the first scan.")
-@click.option("--source", type=click.Choice(["oxts", "filter", "smoother"]), default="smoother", show_default=True,
-              help="oxts: the OXTS solution as recorded; filter: forward INS/GNSS Kalman filter; smoother: + RTS.")
-@click.option("--loop", type=click.Choice(["open", "closed"]), default="closed", show_default=True,
-              help="Closed loop feeds the estimated errors back into the INS; open loop (the 3MT paper) does not.")
-@click.option("--rate", type=click.Choice(["auto", "100", "10"]), default="auto", show_default=True,
-              help="OXTS input: auto = the 100 Hz extract when the drive has one, else the 10 Hz synced records.")
-@click.option("--filter-states", type=click.Choice(["auto", "15"]), default="auto", show_default=True,
-              help="auto: OXTS errors as Gauss-Markov states (18 at 100 Hz, 21 at 10 Hz); 15: the paper's plain "
-                   "filter (OXTS errors white, in R).")
-@click.option("--timestamp-fallback", type=click.Choice(["none", "oxts"]), default="none", show_default=True,
-              help="A bad velodyne_points/timestamps.txt (garbled, repeated, backwards, wrong count) stops the run; "
-                   "'oxts' takes the synced OXTS stamps instead (reported). A missing file always falls back.")
-@click.option("--velocity/--no-velocity", default=False, show_default=True,
-              help="Also use the OXTS velocity as a measurement.")
-@click.option("--cov", "cov_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Also write the 6x6 pose covariances (36 numbers a line: E, N, U m then rotation rad).")
-@click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Write report.md/.json and PNG plots comparing all three sources (vs ground truth if present).")
-def poses(drive_dir: Path, out: Path, source: str, loop: str, rate: str, filter_states: str,
-          timestamp_fallback: str, velocity: bool,
-          cov_path: Path | None, report_dir: Path | None) -> None:
+@click.option(
+    "--drive",
+    "drive_dir",
+    required=True,
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Raw drive folder (<date>/<date>_drive_NNNN_sync); its _extract sibling is used when present.",
+)
+@click.option(
+    "--out",
+    required=True,
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Poses text file: one line per scan, row-major 3x4 T_world<-imu, world = ENU at the first scan.",
+)
+@click.option(
+    "--source",
+    type=click.Choice(["oxts", "filter", "smoother"]),
+    default="smoother",
+    show_default=True,
+    help="oxts: the OXTS solution as recorded; filter: forward INS/GNSS Kalman filter; smoother: + RTS.",
+)
+@click.option(
+    "--loop",
+    type=click.Choice(["open", "closed"]),
+    default="closed",
+    show_default=True,
+    help="Closed loop feeds the estimated errors back into the INS; open loop (the 3MT paper) does not.",
+)
+@click.option(
+    "--rate",
+    type=click.Choice(["auto", "100", "10"]),
+    default="auto",
+    show_default=True,
+    help="OXTS input: auto = the 100 Hz extract when the drive has one, else the 10 Hz synced records.",
+)
+@click.option(
+    "--filter-states",
+    type=click.Choice(["auto", "15"]),
+    default="auto",
+    show_default=True,
+    help="auto: OXTS errors as Gauss-Markov states (18 at 100 Hz, 21 at 10 Hz); 15: the paper's plain "
+    "filter (OXTS errors white, in R).",
+)
+@click.option(
+    "--timestamp-fallback",
+    type=click.Choice(["none", "oxts"]),
+    default="none",
+    show_default=True,
+    help="A bad velodyne_points/timestamps.txt (garbled, repeated, backwards, wrong count) stops the run; "
+    "'oxts' takes the synced OXTS stamps instead (reported). A missing file always falls back.",
+)
+@click.option(
+    "--velocity/--no-velocity", default=False, show_default=True, help="Also use the OXTS velocity as a measurement."
+)
+@click.option(
+    "--cov",
+    "cov_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Also write the 6x6 pose covariances (36 numbers a line: E, N, U m then rotation rad).",
+)
+@click.option(
+    "--report",
+    "report_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=None,
+    help="Write report.md/.json and PNG plots comparing all three sources (vs ground truth if present).",
+)
+def poses(
+    drive_dir: Path,
+    out: Path,
+    source: str,
+    loop: str,
+    rate: str,
+    filter_states: str,
+    timestamp_fallback: str,
+    velocity: bool,
+    cov_path: Path | None,
+    report_dir: Path | None,
+) -> None:
     """Estimate the IMU pose of every scan of a KITTI (or synthetic KITTI) raw drive and write it as text."""
     import numpy as np
     from adi_prep.navigation.ins_gnss import NavConfig, NavigationError, run_filter
@@ -76,12 +130,14 @@ def poses(drive_dir: Path, out: Path, source: str, loop: str, rate: str, filter_
         wanted = ["oxts", "filter", "smoother"] if report_dir is not None else [source]
         results = {}
         run = None
-        with click.progressbar(wanted, label=f"poses from {inp.rate} OXTS ({len(inp.t_oxts)} records)",
-                               file=sys.stderr) as bar:
+        with click.progressbar(
+            wanted, label=f"poses from {inp.rate} OXTS ({len(inp.t_oxts)} records)", file=sys.stderr
+        ) as bar:
             for name in bar:
                 if name == "oxts":
-                    results[name] = estimate_scan_poses(inp.t_oxts, inp.records, inp.t_scans, name, cfg,
-                                                        scan_records=inp.scan_records, t0_ns=inp.t0_ns)
+                    results[name] = estimate_scan_poses(
+                        inp.t_oxts, inp.records, inp.t_scans, name, cfg, scan_records=inp.scan_records, t0_ns=inp.t0_ns
+                    )
                     continue
                 if run is None:  # filter and smoother share one forward run
                     run = run_filter(inp.t_oxts, inp.records, cfg, inp.source_name)
@@ -98,13 +154,22 @@ def poses(drive_dir: Path, out: Path, source: str, loop: str, rate: str, filter_
 
             gt_poses = gt.poses_imu if gt is not None else None
             if gt_poses is not None and len(gt_poses) != len(res.T_world_imu):
-                click.echo(f"warning: {gt.root}: {len(gt_poses)} ground-truth poses for {len(res.T_world_imu)} "
-                           "scans: no comparison", err=True)
+                click.echo(
+                    f"warning: {gt.root}: {len(gt_poses)} ground-truth poses for {len(res.T_world_imu)} "
+                    "scans: no comparison",
+                    err=True,
+                )
                 gt_poses = None
             biases = (gt.accel_bias, gt.gyro_bias) if gt is not None and gt.accel_bias is not None else None
-            write_pose_report(report_dir, results, gt_poses, biases, title=drive_dir.name,
-                              inputs=f"{inp.rate} OXTS from {inp.source_name}, {len(inp.t_scans)} scans, "
-                                     f"loop {loop}, velocity aiding {'on' if velocity else 'off'}")
+            write_pose_report(
+                report_dir,
+                results,
+                gt_poses,
+                biases,
+                title=drive_dir.name,
+                inputs=f"{inp.rate} OXTS from {inp.source_name}, {len(inp.t_scans)} scans, "
+                f"loop {loop}, velocity aiding {'on' if velocity else 'off'}",
+            )
     except (KittiFormatError, NavigationError, FileNotFoundError) as exc:
         raise click.ClickException(str(exc)) from None
     for p in inp.problems + res.problems:

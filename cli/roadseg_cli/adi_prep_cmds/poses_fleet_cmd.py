@@ -13,12 +13,25 @@ from roadseg_cli.options import check_output
 
 @click.command("poses-fleet")
 @click.argument("root", type=click.Path(exists=True, file_okay=False, path_type=Path))
-@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
-              help="Folder for fleet.md / fleet.json / fleet.png (and noise_fit.json with --fit).")
-@click.option("--filter-states", type=click.Choice(["auto", "15", "both"]), default="both", show_default=True,
-              help="auto: 18/21 states (OXTS errors as Gauss-Markov states); 15: the paper's plain filter; both.")
-@click.option("--fit/--no-fit", default=False, show_default=True,
-              help="Also recompute the noise model's fit from these drives (navigation.noise).")
+@click.option(
+    "--out",
+    required=True,
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Folder for fleet.md / fleet.json / fleet.png (and noise_fit.json with --fit).",
+)
+@click.option(
+    "--filter-states",
+    type=click.Choice(["auto", "15", "both"]),
+    default="both",
+    show_default=True,
+    help="auto: 18/21 states (OXTS errors as Gauss-Markov states); 15: the paper's plain filter; both.",
+)
+@click.option(
+    "--fit/--no-fit",
+    default=False,
+    show_default=True,
+    help="Also recompute the noise model's fit from these drives (navigation.noise).",
+)
 def poses_fleet(root: Path, out: Path, filter_states: str, fit: bool) -> None:
     """Run the INS/GNSS smoother over every KITTI drive (folders with oxts/) under ROOT and report consistency."""
     from adi_prep.navigation.fleet import find_drives, run_fleet, write_fleet_report
@@ -34,13 +47,18 @@ def poses_fleet(root: Path, out: Path, filter_states: str, fit: bool) -> None:
         raise click.ClickException(f"{out}: cannot create the output folder ({exc.strerror})") from None
     modes = ["auto", "15"] if filter_states == "both" else [filter_states]
     for mode in modes:
-        with click.progressbar(length=len(drives), label=f"{mode} states over {len(drives)} drives",
-                               file=sys.stderr) as bar:
+        with click.progressbar(
+            length=len(drives), label=f"{mode} states over {len(drives)} drives", file=sys.stderr
+        ) as bar:
             rows = run_fleet(drives, NavConfig(filter_states=mode), progress=lambda _d: bar.update(1))
         sub = out / ("augmented" if mode == "auto" else "plain15")
         summary = write_fleet_report(sub, rows, f"INS/GNSS smoother, filter_states={mode}, {root}")
-        click.echo(f"[{mode}] " + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
-                                           for k, v in summary.items() if k != "failed"))
+        click.echo(
+            f"[{mode}] "
+            + ", ".join(
+                f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in summary.items() if k != "failed"
+            )
+        )
         for r in rows:
             if r.error:
                 click.echo(f"warning: {r.drive}: {r.error}", err=True)
@@ -53,8 +71,9 @@ def poses_fleet(root: Path, out: Path, filter_states: str, fit: bool) -> None:
         for d in drives:
             s = load_oxts(d / "oxts")
             parts.append(sampling_residuals(s.t_seconds(), s.records))
-        pooled = SamplingResiduals(*(np.concatenate([getattr(p, f) for p in parts])
-                                     for f in SamplingResiduals.__dataclass_fields__))
+        pooled = SamplingResiduals(
+            *(np.concatenate([getattr(p, f) for p in parts]) for f in SamplingResiduals.__dataclass_fields__)
+        )
         res = fit_noise_model(pooled)
         (out / "noise_fit.json").write_text(json.dumps(res, indent=1))
         click.echo(f"noise fit over {res['steps']} steps written to {out / 'noise_fit.json'}")

@@ -12,25 +12,60 @@ from roadseg_cli.options import check_output
 
 
 @click.command("road")
-@click.option("--road-root", type=click.Path(file_okay=False, path_type=Path), required=True,
-              help="The data_road folder (training/, testing/).")
+@click.option(
+    "--road-root",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="The data_road folder (training/, testing/).",
+)
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="Cache file (.h5).")
-@click.option("--split", type=click.Choice(ROAD_SPLITS), required=True,
-              help="train = indices 000000-000067 of each training category, val = the rest (the paper's 70/30 "
-                   "as in the public 3MT code; categories without indices above 67 split 70/30 by position), "
-                   "test = data_road/testing.")
-@click.option("--raw-root", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Root of the raw drives the mapping points into (3-channel ADIs for mapped frames).")
-@click.option("--mapping", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Road-to-raw mapping file ('<split> <frame> <drive rel. to raw root> <index>' lines).")
-@click.option("--allow-missing-scans", is_flag=True,
-              help="Frames without a velodyne scan are written with empty LiDAR channels (image, label and "
-                   "calibration kept) instead of stopping the run.")
+@click.option(
+    "--split",
+    type=click.Choice(ROAD_SPLITS),
+    required=True,
+    help="train = indices 000000-000067 of each training category, val = the rest (the paper's 70/30 "
+    "as in the public 3MT code; categories without indices above 67 split 70/30 by position), "
+    "test = data_road/testing.",
+)
+@click.option(
+    "--raw-root",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=None,
+    help="Root of the raw drives the mapping points into (3-channel ADIs for mapped frames).",
+)
+@click.option(
+    "--mapping",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Road-to-raw mapping file ('<split> <frame> <drive rel. to raw root> <index>' lines).",
+)
+@click.option(
+    "--allow-missing-scans",
+    is_flag=True,
+    help="Frames without a velodyne scan are written with empty LiDAR channels (image, label and "
+    "calibration kept) instead of stopping the run.",
+)
 @adi_options
-def road(road_root: Path, out: Path, split: str, raw_root: Path | None, mapping: Path | None,
-         allow_missing_scans: bool, adi_mode: str, pose_source: str, window: str, max_3d_dist: float,
-         max_3d_dist_rel: float, adi_scale: float, timestamp_fallback: str, workers: int, shard: str | None,
-         skip_bad: bool, compression: str, overwrite: bool) -> None:
+def road(
+    road_root: Path,
+    out: Path,
+    split: str,
+    raw_root: Path | None,
+    mapping: Path | None,
+    allow_missing_scans: bool,
+    adi_mode: str,
+    pose_source: str,
+    window: str,
+    max_3d_dist: float,
+    max_3d_dist_rel: float,
+    adi_scale: float,
+    timestamp_fallback: str,
+    workers: int,
+    shard: str | None,
+    skip_bad: bool,
+    compression: str,
+    overwrite: bool,
+) -> None:
     """Preprocess a road-benchmark split: RGB, ADI, depth, normals, devkit labels (1 road, 0 not, 255 ignored).
 
     Frames the mapping ties to a raw drive get 3-channel temporal ADIs (scans t-1, t-2 of that drive); the
@@ -44,7 +79,19 @@ def road(road_root: Path, out: Path, split: str, raw_root: Path | None, mapping:
         raise click.UsageError("--raw-root and --mapping go together")
     check_output(out)
     config = make_config(adi_mode, pose_source, window, max_3d_dist, max_3d_dist_rel, adi_scale, timestamp_fallback)
-    run_and_report(run_road, out, road_root=road_root, split=split, config=config, raw_root=raw_root,
-                   mapping=mapping, shard=shard, workers=workers, skip_bad=skip_bad, overwrite=overwrite,
-                   allow_missing_scans=allow_missing_scans, progress=progress_factory(f"{split} frames"),
-                   compression="" if compression == "none" else compression)
+    run_and_report(
+        run_road,
+        out,
+        road_root=road_root,
+        split=split,
+        config=config,
+        raw_root=raw_root,
+        mapping=mapping,
+        shard=shard,
+        workers=workers,
+        skip_bad=skip_bad,
+        overwrite=overwrite,
+        allow_missing_scans=allow_missing_scans,
+        progress=progress_factory(f"{split} frames"),
+        compression="" if compression == "none" else compression,
+    )

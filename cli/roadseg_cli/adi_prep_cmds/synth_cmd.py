@@ -9,35 +9,93 @@ import click
 
 
 @click.command("synth")
-@click.option("--out", "out", required=True, type=click.Path(file_okay=False, path_type=Path),
-              help="Root folder: DIR/<date>/<date>_drive_<NNNN>_sync (+ _extract), DIR/data_road with --road.")
+@click.option(
+    "--out",
+    "out",
+    required=True,
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Root folder: DIR/<date>/<date>_drive_<NNNN>_sync (+ _extract), DIR/data_road with --road.",
+)
 @click.option("--frames", default=100, show_default=True, type=click.IntRange(min=1), help="Scans in the drive.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Same seed, same bytes.")
-@click.option("--size", default="kitti", show_default=True, type=click.Choice(["kitti", "small"]),
-              help="kitti: 375x1242 images, 0.18 deg LiDAR steps (~120k points); small: 1/4 images, 0.72 deg.")
-@click.option("--drive-number", default=9001, show_default=True, type=click.IntRange(0, 9999),
-              help="NNNN of the drive folder name.")
+@click.option(
+    "--size",
+    default="kitti",
+    show_default=True,
+    type=click.Choice(["kitti", "small"]),
+    help="kitti: 375x1242 images, 0.18 deg LiDAR steps (~120k points); small: 1/4 images, 0.72 deg.",
+)
+@click.option(
+    "--drive-number",
+    default=9001,
+    show_default=True,
+    type=click.IntRange(0, 9999),
+    help="NNNN of the drive folder name.",
+)
 @click.option("--road", is_flag=True, help="Also write DIR/data_road (um, umm, uu drives) and its mapping file.")
-@click.option("--road-frames", default=20, show_default=True, type=click.IntRange(min=1),
-              help="Training frames per road category.")
-@click.option("--road-test-frames", default=None, type=click.IntRange(min=0),
-              help="Testing frames per road category [default: half of --road-frames].")
-@click.option("--road-stride", default=3, show_default=True, type=click.IntRange(min=1),
-              help="Scans between consecutive road frames of a category drive.")
-@click.option("--calib-dir", default=None, type=click.Path(file_okay=False, exists=True, path_type=Path),
-              help="KITTI date folder whose calib_*.txt to use [default: the real 2011_09_26 files shipped "
-                   "with the package].")
+@click.option(
+    "--road-frames",
+    default=20,
+    show_default=True,
+    type=click.IntRange(min=1),
+    help="Training frames per road category.",
+)
+@click.option(
+    "--road-test-frames",
+    default=None,
+    type=click.IntRange(min=0),
+    help="Testing frames per road category [default: half of --road-frames].",
+)
+@click.option(
+    "--road-stride",
+    default=3,
+    show_default=True,
+    type=click.IntRange(min=1),
+    help="Scans between consecutive road frames of a category drive.",
+)
+@click.option(
+    "--calib-dir",
+    default=None,
+    type=click.Path(file_okay=False, exists=True, path_type=Path),
+    help="KITTI date folder whose calib_*.txt to use [default: the real 2011_09_26 files shipped with the package].",
+)
 @click.option("--overwrite", is_flag=True, help="Replace drives / data_road that already exist.")
-@click.option("--cityscapes", is_flag=True,
-              help="Instead of a drive, write DIR/cityscapes: a Cityscapes-format set (leftImg8bit, disparity, "
-                   "camera, gtFine; 2 cities per train/val/test split) for `adi-prep cityscapes`.")
-@click.option("--city-frames", default=3, show_default=True, type=click.IntRange(min=1),
-              help="With --cityscapes: frames per city and split.")
-@click.option("--city-scale", default=0.125, show_default=True, type=click.FloatRange(0.0, 1.0, min_open=True),
-              help="With --cityscapes: image size as a fraction of the real 1024x2048 (0.125: 128x256).")
-def synth(out: Path, frames: int, seed: int, size: str, drive_number: int, road: bool, road_frames: int,
-          road_test_frames: int | None, road_stride: int, calib_dir: Path | None, overwrite: bool,
-          cityscapes: bool, city_frames: int, city_scale: float) -> None:
+@click.option(
+    "--cityscapes",
+    is_flag=True,
+    help="Instead of a drive, write DIR/cityscapes: a Cityscapes-format set (leftImg8bit, disparity, "
+    "camera, gtFine; 2 cities per train/val/test split) for `adi-prep cityscapes`.",
+)
+@click.option(
+    "--city-frames",
+    default=3,
+    show_default=True,
+    type=click.IntRange(min=1),
+    help="With --cityscapes: frames per city and split.",
+)
+@click.option(
+    "--city-scale",
+    default=0.125,
+    show_default=True,
+    type=click.FloatRange(0.0, 1.0, min_open=True),
+    help="With --cityscapes: image size as a fraction of the real 1024x2048 (0.125: 128x256).",
+)
+def synth(
+    out: Path,
+    frames: int,
+    seed: int,
+    size: str,
+    drive_number: int,
+    road: bool,
+    road_frames: int,
+    road_test_frames: int | None,
+    road_stride: int,
+    calib_dir: Path | None,
+    overwrite: bool,
+    cityscapes: bool,
+    city_frames: int,
+    city_scale: float,
+) -> None:
     """Synthesise a KITTI-format drive with true poses, IMU biases and road masks; print its path last.
 
     The world: a road with curbs, lane markings, sidewalks, buildings, walls, poles, parked and moving vehicles,
@@ -61,8 +119,14 @@ def synth(out: Path, frames: int, seed: int, size: str, drive_number: int, road:
             raise click.ClickException(str(exc)) from exc
         click.echo(str(city_root))
         return
-    cfg = DriveConfig(frames=frames, seed=seed, size=size, drive_number=drive_number,
-                      calib_dir=str(calib_dir) if calib_dir else None, overwrite=overwrite)
+    cfg = DriveConfig(
+        frames=frames,
+        seed=seed,
+        size=size,
+        drive_number=drive_number,
+        calib_dir=str(calib_dir) if calib_dir else None,
+        overwrite=overwrite,
+    )
     try:
         target = out / cfg.date / drive_name(cfg)
         if target.exists() and not overwrite:
@@ -70,16 +134,22 @@ def synth(out: Path, frames: int, seed: int, size: str, drive_number: int, road:
         out.mkdir(parents=True, exist_ok=True)
         if road:
             n_test = road_frames // 2 if road_test_frames is None else road_test_frames
-            rcfg = RoadSetConfig(train_frames=road_frames, test_frames=n_test, stride=road_stride, seed=seed,
-                                 size=size, overwrite=overwrite,
-                                 calib_dir=str(calib_dir) if calib_dir else None)
+            rcfg = RoadSetConfig(
+                train_frames=road_frames,
+                test_frames=n_test,
+                stride=road_stride,
+                seed=seed,
+                size=size,
+                overwrite=overwrite,
+                calib_dir=str(calib_dir) if calib_dir else None,
+            )
             n_scans = rcfg.first_index + (road_frames + n_test - 1) * road_stride + 1
-            with click.progressbar(length=n_scans * len(rcfg.categories), label="road-set drives",
-                                   file=sys.stderr) as bar:
+            with click.progressbar(
+                length=n_scans * len(rcfg.categories), label="road-set drives", file=sys.stderr
+            ) as bar:
                 road_root = synth_road_set(out, rcfg, progress=bar.update)
             click.echo(f"road set: {road_root} (mapping: {road_root / 'road_mapping.txt'})")
-        with click.progressbar(length=frames, label=f"drive {drive_number:04d}",
-                               file=sys.stderr) as bar:
+        with click.progressbar(length=frames, label=f"drive {drive_number:04d}", file=sys.stderr) as bar:
             drive = synth_drive(out, cfg, progress=bar.update)
     except (SynthError, MotionError, KittiFormatError, OSError) as exc:
         raise click.ClickException(str(exc)) from exc

@@ -29,7 +29,7 @@ def bench_cityscapes(quick: bool) -> dict:
         synth_s = time.perf_counter() - t0
         frame = CityscapesDataset(root, "val")[0]
         out: dict = {"frame_size": list(frame.image().shape[:2]), "synth_frame_s": synth_s}
-        for res in (("full",) if quick else ("half", "full")):
+        for res in ("full",) if quick else ("half", "full"):
             runs = []
             for _ in range(1 if quick else 3):
                 t = time.perf_counter()

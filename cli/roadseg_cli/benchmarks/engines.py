@@ -10,8 +10,13 @@ from roadseg_model.fast_inference import ENGINES, bf16_supported, compare_output
 from roadseg_model.model import build_model, get_config
 
 
-def bench_engines(quick: bool, device: str = "cpu", config: str = "paper-fusion-sd-n",
-                  backbone: str | None = None, size: tuple[int, int] | None = None) -> dict[str, Any]:
+def bench_engines(
+    quick: bool,
+    device: str = "cpu",
+    config: str = "paper-fusion-sd-n",
+    backbone: str | None = None,
+    size: tuple[int, int] | None = None,
+) -> dict[str, Any]:
     """Median seconds per batch-1 frame of each engine, the ratio to eager, and the agreement of the outputs.
 
     Full: HRNet-W32 at 384x1280 (the paper's setting); quick: HRNet-W18-Small-v2 at 128x384.
@@ -24,8 +29,7 @@ def bench_engines(quick: bool, device: str = "cpu", config: str = "paper-fusion-
     x = torch.randn(1, 3, h, w, device=device)
     inputs = (x, x.clone())
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
-    out: dict[str, Any] = {"config": config, "backbone": backbone, "size": [h, w], "device": device,
-                           "engines": {}}
+    out: dict[str, Any] = {"config": config, "backbone": backbone, "size": [h, w], "device": device, "engines": {}}
     names = [n for n in ENGINES if n != "compiled" or device.startswith("cuda")]
     ref = None
     for name in names:

@@ -84,13 +84,23 @@ def bench_match_road(quick: bool) -> dict:
     n_variants = 48 if quick else 200
     workers_n = min(2 if quick else 8, os.cpu_count() or 1)
     rng = np.random.default_rng(0)
-    out: dict[str, Any] = {"quick": quick, "cores": os.cpu_count(), "workers_n": workers_n,
-                           "note": "raw files freshly written (page cache): decode/hash throughput, not disk"}
+    out: dict[str, Any] = {
+        "quick": quick,
+        "cores": os.cpu_count(),
+        "workers_n": workers_n,
+        "note": "raw files freshly written (page cache): decode/hash throughput, not disk",
+    }
     with tempfile.TemporaryDirectory(prefix="bench_match_road_") as tmp:
         root = Path(tmp)
         t0 = time.perf_counter()
-        cfg = RoadSetConfig(train_frames=3 if quick else 6, test_frames=1 if quick else 2, stride=1, seed=5,
-                            size="kitti", categories=("um",) if quick else ("um", "uu"))
+        cfg = RoadSetConfig(
+            train_frames=3 if quick else 6,
+            test_frames=1 if quick else 2,
+            stride=1,
+            seed=5,
+            size="kitti",
+            categories=("um",) if quick else ("um", "uu"),
+        )
         road = synth_road_set(root, cfg)
         out["render_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -119,7 +129,8 @@ def bench_match_road(quick: bool) -> dict:
 
     scale = KITTI_RAW_FRAMES / n_raw
     out["extrapolated"] = {
-        "raw_frames": KITTI_RAW_FRAMES, "road_frames": KITTI_ROAD_FRAMES,
+        "raw_frames": KITTI_RAW_FRAMES,
+        "road_frames": KITTI_ROAD_FRAMES,
         "index_s_1_worker": KITTI_RAW_FRAMES / out["index_frames_per_s_1_worker"],
         "index_s_n_workers": KITTI_RAW_FRAMES / out["index_frames_per_s_n_workers"],
         "match_s_with_scans_1_worker": KITTI_ROAD_FRAMES * out["match_s_per_road_frame_with_scans"],

@@ -19,9 +19,14 @@ from roadseg_model.model import CONFIGS, ModelConfig, build_model, get_config
 from roadseg_model.summary import summarize
 
 # The paper's runtimes per frame at 384x1280 on a V100 (reference.md §6), for comparison.
-PAPER_V100_S: dict[str, float] = {"paper-rgb-s": 0.044, "paper-lidar-s": 0.044, "paper-fusion-s": 0.072,
-                                  "paper-fusion-sd": 0.084, "paper-fusion-sd-n": 0.089,
-                                  "paper-fusion-sd-n-standard": 0.074}
+PAPER_V100_S: dict[str, float] = {
+    "paper-rgb-s": 0.044,
+    "paper-lidar-s": 0.044,
+    "paper-fusion-s": 0.072,
+    "paper-fusion-sd": 0.084,
+    "paper-fusion-sd-n": 0.089,
+    "paper-fusion-sd-n-standard": 0.074,
+}
 
 
 def _time(fn: Callable[[], Any], warmup: int, runs: int, sync: Callable[[], None]) -> list[float]:
@@ -50,9 +55,15 @@ def _stats(times: list[float]) -> dict[str, Any]:
     return {"median_s": statistics.median(times), "min_s": min(times), "max_s": max(times), "runs": len(times)}
 
 
-def bench_models(configs: Sequence[str] | None = None, height: int = 384, width: int = 1280, quick: bool = False,
-                 device: str = "cpu", backbone: str | None = None,
-                 threads: Sequence[int] | None = None) -> dict[str, Any]:
+def bench_models(
+    configs: Sequence[str] | None = None,
+    height: int = 384,
+    width: int = 1280,
+    quick: bool = False,
+    device: str = "cpu",
+    backbone: str | None = None,
+    threads: Sequence[int] | None = None,
+) -> dict[str, Any]:
     """Median forward seconds per configuration; ``models[name]`` is fp32 at the default thread count.
 
     ``threads`` (CPU only) lists torch thread counts to measure (default: the current count; in a full run also 1).
@@ -68,8 +79,15 @@ def bench_models(configs: Sequence[str] | None = None, height: int = 384, width:
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     result: dict[str, Any] = {
         "device": str(dev) if dev.type == "cpu" else torch.cuda.get_device_name(dev),
-        "height": height, "width": width, "batch": 1, "quick": quick, "warmup": warmup,
-        "torch_threads": default_threads, "torch": torch.__version__, "models": {}, "details": {},
+        "height": height,
+        "width": width,
+        "batch": 1,
+        "quick": quick,
+        "warmup": warmup,
+        "torch_threads": default_threads,
+        "torch": torch.__version__,
+        "models": {},
+        "details": {},
         "loadavg_1min_before": _loadavg(),
         "paper_v100_s": {n: PAPER_V100_S[n] for n in names if n in PAPER_V100_S},
     }
@@ -85,8 +103,9 @@ def bench_models(configs: Sequence[str] | None = None, height: int = 384, width:
                 result["models"][name] = detail["fp32"][key]["median_s"]
             else:
                 result["models"][name] = detail["fp32"]["median_s"]
-                result.setdefault("models_amp_fp16_channels_last", {})[name] = \
-                    detail["amp_fp16_channels_last"]["median_s"]
+                result.setdefault("models_amp_fp16_channels_last", {})[name] = detail["amp_fp16_channels_last"][
+                    "median_s"
+                ]
     finally:
         torch.set_num_threads(default_threads)
         torch.backends.cudnn.benchmark = old_benchmark
@@ -94,15 +113,27 @@ def bench_models(configs: Sequence[str] | None = None, height: int = 384, width:
     return result
 
 
-def _bench_one(cfg: ModelConfig, dev: torch.device, height: int, width: int, warmup: int, runs: int,
-               threads: Sequence[int], sync: Callable[[], None], channels_last_cpu: bool = False) -> dict[str, Any]:
+def _bench_one(
+    cfg: ModelConfig,
+    dev: torch.device,
+    height: int,
+    width: int,
+    warmup: int,
+    runs: int,
+    threads: Sequence[int],
+    sync: Callable[[], None],
+    channels_last_cpu: bool = False,
+) -> dict[str, Any]:
     """Timings of one configuration: fp32 per thread count (CPU; optionally channels-last at the current count)
     or fp32 + AMP fp16 channels-last (CUDA)."""
     model = build_model(cfg).eval().to(dev)
     x = torch.randn(1, 3, height, width, device=dev)
     rgb, lidar = (x if cfg.uses_rgb else None), (x if cfg.uses_lidar else None)
-    detail: dict[str, Any] = {"backbone": cfg.backbone, "parameters": sum(p.numel() for p in model.parameters()),
-                              "macs": summarize(cfg, height, width).total_macs}
+    detail: dict[str, Any] = {
+        "backbone": cfg.backbone,
+        "parameters": sum(p.numel() for p in model.parameters()),
+        "macs": summarize(cfg, height, width).total_macs,
+    }
 
     def forward() -> Any:
         return model(rgb, lidar)

@@ -22,5 +22,11 @@ def bench_motion(quick: bool) -> dict:
         times.append(time.perf_counter() - t0)
     median = float(np.median(times))
     n_rec = int(res.times_100hz_ns.shape[0])
-    return {"drive_minutes": minutes, "n_scans": n_scans, "n_100hz_records": n_rec,
-            "median_s": median, "min_s": float(np.min(times)), "records_per_s": n_rec / median}
+    return {
+        "drive_minutes": minutes,
+        "n_scans": n_scans,
+        "n_100hz_records": n_rec,
+        "median_s": median,
+        "min_s": float(np.min(times)),
+        "records_per_s": n_rec / median,
+    }

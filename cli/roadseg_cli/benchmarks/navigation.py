@@ -131,16 +131,30 @@ def bench_navigation(quick: bool) -> dict:
         del run
     # summary table: mean over drives of each statistic
     table: dict = {}
-    lines = ["| input | source | t/t-1 trans RMS cm | p95 cm | rot RMS deg | p95 deg | t/t-2 trans RMS cm | p95 cm | "
-             "rot RMS deg | p95 deg |", "|---|---|---|---|---|---|---|---|---|---|"]
-    keys = ["t1_trans_rms_cm", "t1_trans_p95_cm", "t1_rot_rms_deg", "t1_rot_p95_deg", "t2_trans_rms_cm",
-            "t2_trans_p95_cm", "t2_rot_rms_deg", "t2_rot_p95_deg"]
+    lines = [
+        "| input | source | t/t-1 trans RMS cm | p95 cm | rot RMS deg | p95 deg | t/t-2 trans RMS cm | p95 cm | "
+        "rot RMS deg | p95 deg |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    keys = [
+        "t1_trans_rms_cm",
+        "t1_trans_p95_cm",
+        "t1_rot_rms_deg",
+        "t1_rot_p95_deg",
+        "t2_trans_rms_cm",
+        "t2_trans_p95_cm",
+        "t2_rot_rms_deg",
+        "t2_rot_p95_deg",
+    ]
     for rate in ("100", "10"):
         for src in ("oxts", "filter", "smoother"):
             vals = {k: _mean([r["rpe"][src][k] for r in runs if r["rate"] == rate]) for k in keys}
             table[f"{rate}hz_{src}"] = vals
-            lines.append(f"| {rate} Hz | {src} | " + " | ".join(
-                f"{vals[k]:.3f}" if "cm" in k else f"{vals[k]:.4f}" for k in keys) + " |")
+            lines.append(
+                f"| {rate} Hz | {src} | "
+                + " | ".join(f"{vals[k]:.3f}" if "cm" in k else f"{vals[k]:.4f}" for k in keys)
+                + " |"
+            )
     checks = {}
     for rate in ("100", "10"):
         for k in ("t1_trans_rms_cm", "t2_trans_rms_cm"):
@@ -149,28 +163,35 @@ def bench_navigation(quick: bool) -> dict:
             checks[f"{rate}hz_{k}_smoother_beats_filter"] = bool(s < f)
     cons_f = _mean([r["consistency_filter"]["all"] for r in runs if "consistency_filter" in r])
     cons_s = _mean([r["consistency_smoother"]["all"] for r in runs if "consistency_smoother" in r])
-    cons_parts = {p: _mean([r["consistency_filter"][p] for r in runs if "consistency_filter" in r])
-                  for p in ("position", "velocity", "attitude")}
-    cons_parts_s = {p: _mean([r["consistency_smoother"][p] for r in runs if "consistency_smoother" in r])
-                    for p in ("position", "velocity", "attitude")}
+    cons_parts = {
+        p: _mean([r["consistency_filter"][p] for r in runs if "consistency_filter" in r])
+        for p in ("position", "velocity", "attitude")
+    }
+    cons_parts_s = {
+        p: _mean([r["consistency_smoother"][p] for r in runs if "consistency_smoother" in r])
+        for p in ("position", "velocity", "attitude")
+    }
     ba_err = _mean([r["accel_bias_error"] for r in runs if r["rate"] == "100"])
     bg_err = _mean([r["gyro_bias_error"] for r in runs if r["rate"] == "100"])
     ba_true = _mean([r["accel_bias_true"] for r in runs if r["rate"] == "100"])
     bg_true = _mean([r["gyro_bias_true"] for r in runs if r["rate"] == "100"])
     eps = speed["closed"]["epochs_per_s_cpu"]
-    lines += ["", f"Drives: {len(seeds)} seeds x IMU grades {grades}, {n_scans} scans (10 Hz) each, default NavConfig "
-              "(closed loop, position aiding); means over drives.",
-              f"Filter 3-sigma consistency at 100 Hz: {cons_f:.3f} (position {cons_parts['position']:.3f}, velocity "
-              f"{cons_parts['velocity']:.3f}, attitude {cons_parts['attitude']:.3f}); smoother {cons_s:.3f} (position "
-              f"{cons_parts_s['position']:.3f}, velocity {cons_parts_s['velocity']:.3f}, attitude "
-              f"{cons_parts_s['attitude']:.3f}). Rejected measurements: {sum(r['rejected'] for r in runs)}, confirmed "
-              f"OXTS steps: {sum(r['oxts_steps'] for r in runs)}, OXTS jumps simulated: "
-              f"{sum(r['jumps'] for r in runs if r['rate'] == '100')}.",
-              f"Bias error |estimate - truth| (100 Hz): accel {ba_err:.2e} m/s^2 (true |b| {ba_true:.2e}), gyro "
-              f"{bg_err:.2e} rad/s (true |b| {bg_true:.2e}).",
-              f"Filter + smoother throughput (100 Hz, {speed['closed']['epochs']} epochs): closed loop {eps:,.0f} "
-              f"epochs/s CPU ({speed['closed']['epochs_per_s_wall']:,.0f} wall), open loop "
-              f"{speed['open']['epochs_per_s_cpu']:,.0f} CPU ({speed['open']['epochs_per_s_wall']:,.0f} wall)."]
+    lines += [
+        "",
+        f"Drives: {len(seeds)} seeds x IMU grades {grades}, {n_scans} scans (10 Hz) each, default NavConfig "
+        "(closed loop, position aiding); means over drives.",
+        f"Filter 3-sigma consistency at 100 Hz: {cons_f:.3f} (position {cons_parts['position']:.3f}, velocity "
+        f"{cons_parts['velocity']:.3f}, attitude {cons_parts['attitude']:.3f}); smoother {cons_s:.3f} (position "
+        f"{cons_parts_s['position']:.3f}, velocity {cons_parts_s['velocity']:.3f}, attitude "
+        f"{cons_parts_s['attitude']:.3f}). Rejected measurements: {sum(r['rejected'] for r in runs)}, confirmed "
+        f"OXTS steps: {sum(r['oxts_steps'] for r in runs)}, OXTS jumps simulated: "
+        f"{sum(r['jumps'] for r in runs if r['rate'] == '100')}.",
+        f"Bias error |estimate - truth| (100 Hz): accel {ba_err:.2e} m/s^2 (true |b| {ba_true:.2e}), gyro "
+        f"{bg_err:.2e} rad/s (true |b| {bg_true:.2e}).",
+        f"Filter + smoother throughput (100 Hz, {speed['closed']['epochs']} epochs): closed loop {eps:,.0f} "
+        f"epochs/s CPU ({speed['closed']['epochs_per_s_wall']:,.0f} wall), open loop "
+        f"{speed['open']['epochs_per_s_cpu']:,.0f} CPU ({speed['open']['epochs_per_s_wall']:,.0f} wall).",
+    ]
     return {
         "table": table,
         "checks": checks,

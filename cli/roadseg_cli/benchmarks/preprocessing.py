@@ -50,8 +50,14 @@ def _checksum_cost(records: list, tmp_path: Path, H: int, W: int) -> dict[str, f
             with h5py.File(path, "w") as f:
                 for name, (dtype, shape) in FRAME_DATASETS.items():
                     comp = {} if name in RAW_UNDER_LZF else {"compression": "lzf"}
-                    ds = f.create_dataset(name, shape=(len(records), *shape(H, W)), dtype=dtype,
-                                          chunks=(1, *shape(H, W)), fletcher32=fl, **comp)
+                    ds = f.create_dataset(
+                        name,
+                        shape=(len(records), *shape(H, W)),
+                        dtype=dtype,
+                        chunks=(1, *shape(H, W)),
+                        fletcher32=fl,
+                        **comp,
+                    )
                     for i, rec in enumerate(records):
                         ds[i] = np.asarray(getattr(rec, name)).astype(dtype, copy=False)
             best = min(best, (time.process_time() - c0) / max(1, len(records)))
@@ -83,8 +89,17 @@ def bench_preprocessing(quick: bool) -> dict:
         poses, _ = drive_poses(drive, "groundtruth")
         jobs = drive_frame_jobs(drive, range(len(drive)), poses, config)
         H, W = drive.image(0).shape[:2]
-        writer = CacheWriter(tmp_path / "bench.h5", [j.frame_id for j in jobs], [j.source for j in jobs],
-                             [""] * len(jobs), H, W, config.to_dict(), {}, overwrite=True)
+        writer = CacheWriter(
+            tmp_path / "bench.h5",
+            [j.frame_id for j in jobs],
+            [j.source for j in jobs],
+            [""] * len(jobs),
+            H,
+            W,
+            config.to_dict(),
+            {},
+            overwrite=True,
+        )
         stages: dict[str, list[float]] = {}
         stages_cpu: dict[str, list[float]] = {}
         frame_cpu, steady_cpu = [], []
@@ -140,8 +155,9 @@ def bench_preprocessing(quick: bool) -> dict:
         max_diff = float(np.max(np.abs(v_fast - v_ref))) if len(proj) else 0.0
 
         # normals of the merged t, t-1, t-2 projection: fast vs the plain-loop reference on a sample of points
-        merged = merge_projections([project_to_image(read_velodyne_bin(c[0][0]), P, H, W, T_t_s=c[0][1])
-                                    for c in jobs[-1].channels])
+        merged = merge_projections(
+            [project_to_image(read_velodyne_bin(c[0][0]), P, H, W, T_t_s=c[0][1]) for c in jobs[-1].channels]
+        )
         n_fast = []
         for _ in range(3):
             c0 = time.process_time()

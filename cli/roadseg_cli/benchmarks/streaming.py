@@ -15,9 +15,28 @@ from typing import Any
 def _predict(ck: Path, drive: str, out: Path, workers: int) -> tuple[float, float, float]:
     """(wall seconds of the frame loop per frame, median preprocessing s, median model s) of one predict run."""
     env = dict(os.environ, OMP_NUM_THREADS="1")  # one core for the model, the other for a preprocessing worker
-    res = subprocess.run([sys.executable, "-m", "roadseg_cli.roadseg_main", "predict", "--ckpt", str(ck), "--drive",
-                          drive, "--out", str(out), "--prep-workers", str(workers), "--device", "cpu"],
-                         capture_output=True, text=True, env=env, check=True)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "roadseg_cli.roadseg_main",
+            "predict",
+            "--ckpt",
+            str(ck),
+            "--drive",
+            drive,
+            "--out",
+            str(out),
+            "--prep-workers",
+            str(workers),
+            "--device",
+            "cpu",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        check=True,
+    )
     m = re.search(r"streamed: ([\d.]+) frames/s", res.stdout)
     med = re.search(r"preprocessing \(read, project, ADI\) ([\d.]+) ms, model ([\d.]+) ms", res.stdout)
     if m is None or med is None:
@@ -41,22 +60,47 @@ def bench_streamed(quick: bool) -> dict[str, Any]:
     h, w = (128, 384) if quick else (192, 640)
     with tempfile.TemporaryDirectory(prefix="bench_stream_") as tmp:
         t = Path(tmp)
-        synth = subprocess.run([sys.executable, "-m", "roadseg_cli.adi_prep_main", "synth", "--out", str(t / "s"),
-                                "--frames", str(frames)], capture_output=True, text=True, check=True)
+        synth = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "roadseg_cli.adi_prep_main",
+                "synth",
+                "--out",
+                str(t / "s"),
+                "--frames",
+                str(frames),
+            ],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
         drive = synth.stdout.strip().splitlines()[-1]
         cfg = get_config("paper-fusion-sd-n", backbone="hrnet_w18_small_v2")
         torch.manual_seed(0)
-        conf = {"model": cfg.to_dict(), "train": {"height": h, "width": w},
-                "adi_norm": AdiNorm((0.1,) * 3, (0.2,) * 3).to_dict(),
-                "preprocessing": {"adi_mode": "temporal", "pose_source": "groundtruth", "lidar_modality": "adi"}}
+        conf = {
+            "model": cfg.to_dict(),
+            "train": {"height": h, "width": w},
+            "adi_norm": AdiNorm((0.1,) * 3, (0.2,) * 3).to_dict(),
+            "preprocessing": {"adi_mode": "temporal", "pose_source": "groundtruth", "lidar_modality": "adi"},
+        }
         ck = save_atomic(model_checkpoint(build_model(cfg), conf), t / "m.pt")
         t0 = time.perf_counter()
         t_seq, t_prep, t_model = _predict(ck, drive, t / "seq", 0)
         t_stream, _, _ = _predict(ck, drive, t / "stream", 1)
         wall = time.perf_counter() - t0
     shorter = min(t_prep, t_model)
-    return {"frames": frames, "network_size": [h, w], "t_prep_s": t_prep, "t_model_s": t_model,
-            "t_seq_s": t_seq, "t_stream_s": t_stream, "streamed_frames_per_s": 1.0 / t_stream,
-            "sequential_frames_per_s": 1.0 / t_seq, "speedup": t_seq / t_stream,
-            "hidden_fraction": (t_seq - t_stream) / shorter if shorter > 0 else float("nan"),
-            "stage_ratio": max(t_prep, t_model) / shorter if shorter > 0 else float("nan"), "wall_s": wall}
+    return {
+        "frames": frames,
+        "network_size": [h, w],
+        "t_prep_s": t_prep,
+        "t_model_s": t_model,
+        "t_seq_s": t_seq,
+        "t_stream_s": t_stream,
+        "streamed_frames_per_s": 1.0 / t_stream,
+        "sequential_frames_per_s": 1.0 / t_seq,
+        "speedup": t_seq / t_stream,
+        "hidden_fraction": (t_seq - t_stream) / shorter if shorter > 0 else float("nan"),
+        "stage_ratio": max(t_prep, t_model) / shorter if shorter > 0 else float("nan"),
+        "wall_s": wall,
+    }

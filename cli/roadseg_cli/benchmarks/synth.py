@@ -41,8 +41,9 @@ def bench_synth(quick: bool) -> dict:
         "finish_s": float(sum(timings.get("finish", [0.0]))),
         "median_points_per_scan": float(np.median(n_points)),
         "target": "100-frame kitti drive < 60 s on 2 CPU cores",
-        "projected_100_frames_s": float(sum(timings.get("setup", [0.0])) + 100 * (total - sum(
-            timings.get("setup", [0.0]))) / frames),
+        "projected_100_frames_s": float(
+            sum(timings.get("setup", [0.0])) + 100 * (total - sum(timings.get("setup", [0.0]))) / frames
+        ),
     }
 
 

@@ -55,9 +55,12 @@ def bench_training(quick: bool) -> dict[str, Any]:
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     b = 2
     x = torch.randn(b, 3, *size)
-    tg = {"label": torch.randint(0, 2, (b, *size)), "depth": torch.rand(b, 1, *size) * 40,
-          "normals": torch.nn.functional.normalize(torch.randn(b, 3, *size), dim=1),
-          "normals_valid": torch.ones(b, 1, *size, dtype=torch.bool)}
+    tg = {
+        "label": torch.randint(0, 2, (b, *size)),
+        "depth": torch.rand(b, 1, *size) * 40,
+        "normals": torch.nn.functional.normalize(torch.randn(b, 3, *size), dim=1),
+        "normals_valid": torch.ones(b, 1, *size, dtype=torch.bool),
+    }
 
     def step() -> None:
         loss, _ = compute_loss(model(x, x), tg, cfg)
@@ -67,8 +70,15 @@ def bench_training(quick: bool) -> dict[str, Any]:
 
     step()  # warm-up
     threads = torch.get_num_threads()
-    out["train_step"] = {"config": cfg.name, "backbone": cfg.backbone, "batch": b, "size": list(size),
-                         "median_s": _median_s(step, 2 if quick else 5), "device": "cpu", "threads": threads}
+    out["train_step"] = {
+        "config": cfg.name,
+        "backbone": cfg.backbone,
+        "batch": b,
+        "size": list(size),
+        "median_s": _median_s(step, 2 if quick else 5),
+        "device": "cpu",
+        "threads": threads,
+    }
     torch.set_num_threads(1)  # on a loaded machine OpenMP spin-waiting can make 1 thread faster than several
     try:
         out["train_step"]["median_s_1_thread"] = _median_s(step, 2 if quick else 5)

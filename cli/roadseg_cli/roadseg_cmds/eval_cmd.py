@@ -19,13 +19,16 @@ def format_table(res: dict) -> str:
     lines = [f"{'view':12s} {'category':9s} " + " ".join(f"{k:>7s}" for k in ROAD_KEYS) + f" {'thresh':>7s}"]
     for view in ("perspective", "bev"):
         for cat, m in res.get(view, {}).items():
-            lines.append(f"{view:12s} {cat:9s} " + " ".join(f"{m[k]:7.2f}" for k in ROAD_KEYS)
-                         + f" {m['threshold']:7.3f}")
+            lines.append(
+                f"{view:12s} {cat:9s} " + " ".join(f"{m[k]:7.2f}" for k in ROAD_KEYS) + f" {m['threshold']:7.3f}"
+            )
     if "depth" in res:
         lines.append(f"depth SILog {res['depth']['SILog']:.2f}")
     if "normals" in res:
-        lines.append(f"normals angular error: mean {res['normals']['mean_deg']:.2f} deg, "
-                     f"median {res['normals']['median_deg']:.2f} deg")
+        lines.append(
+            f"normals angular error: mean {res['normals']['mean_deg']:.2f} deg, "
+            f"median {res['normals']['median_deg']:.2f} deg"
+        )
     return "\n".join(lines)
 
 
@@ -49,14 +52,21 @@ def _warn_preprocessing(loaded, caches) -> None:
         except PreprocessingMismatch as exc:
             raise click.ClickException(str(exc)) from None
         if diff:
-            click.echo(f"warning: {p}: preprocessed differently from the model's training caches: {describe(diff)}",
-                       err=True)
+            click.echo(
+                f"warning: {p}: preprocessed differently from the model's training caches: {describe(diff)}", err=True
+            )
 
 
 @click.command("eval")
 @click.option("--ckpt", required=True, type=click.Path(dir_okay=False), help="Checkpoint (last.pt / best.pt).")
-@click.option("--data", "caches", multiple=True, required=True, type=click.Path(dir_okay=False),
-              help="Cache(s) with labels to evaluate on; repeat for several.")
+@click.option(
+    "--data",
+    "caches",
+    multiple=True,
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="Cache(s) with labels to evaluate on; repeat for several.",
+)
 @click.option("--bev", is_flag=True, help="Also evaluate in bird's-eye view (needs calib/Tr_cam_to_road).")
 @click.option("--json", "json_path", default=None, type=click.Path(dir_okay=False), help="Write the metrics here.")
 @click.option("--batch-size", default=4, show_default=True, type=click.IntRange(1))
@@ -86,11 +96,11 @@ def eval_(ckpt, caches, bev, json_path, batch_size, device) -> None:
         ds = dataset_for(loaded, list(caches))
         if not any(ds.has[i]["label"] for i in range(len(ds.paths))):
             raise click.ClickException(f"{', '.join(caches)}: no 'label' dataset: nothing to evaluate against")
-        click.echo(f"{loaded.cfg.describe()}; {len(ds)} frames at network size {ds.size[0]}x{ds.size[1]}",
-                   err=True)
+        click.echo(f"{loaded.cfg.describe()}; {len(ds)} frames at network size {ds.size[0]}x{ds.size[1]}", err=True)
         with click.progressbar(length=len(ds), label="evaluating", file=sys.stderr) as bar:
-            res = evaluate_dataset(loaded.model, loaded.cfg, ds, device=device, batch_size=batch_size, bev=bev,
-                                   on_batch=bar.update)
+            res = evaluate_dataset(
+                loaded.model, loaded.cfg, ds, device=device, batch_size=batch_size, bev=bev, on_batch=bar.update
+            )
     except (CheckpointError, DataError) as exc:
         raise click.ClickException(str(exc)) from exc
     except MetricError as exc:

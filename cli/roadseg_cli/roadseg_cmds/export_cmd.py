@@ -9,8 +9,14 @@ from roadseg_cli.options import check_output
 
 @click.command("export")
 @click.option("--ckpt", required=True, type=click.Path(dir_okay=False), help="Checkpoint (best.pt / last.pt).")
-@click.option("--format", "fmt", default="torchscript", show_default=True,
-              type=click.Choice(["torchscript", "onnx"]), help="onnx needs the 'onnx' and 'onnxruntime' packages.")
+@click.option(
+    "--format",
+    "fmt",
+    default="torchscript",
+    show_default=True,
+    type=click.Choice(["torchscript", "onnx"]),
+    help="onnx needs the 'onnx' and 'onnxruntime' packages.",
+)
 @click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="Output file (.pt / .onnx).")
 @click.option("--height", default=None, type=click.IntRange(32), help="Input height (default: the training height).")
 @click.option("--width", default=None, type=click.IntRange(32), help="Input width (default: the training width).")
@@ -37,5 +43,7 @@ def export(ckpt, fmt, out, height, width) -> None:
         rep = export_model(loaded.model, loaded.cfg, out, fmt=fmt, height=h, width=w, meta=meta)
     except (CheckpointError, ExportError) as exc:
         raise click.ClickException(str(exc)) from exc
-    click.echo(f"{rep.format} model written to {rep.path}: inputs {', '.join(rep.input_names)} (1x3x{h}x{w}), "
-               f"outputs {', '.join(rep.outputs)}; max abs diff vs the original {rep.max_abs_diff:.3g}")
+    click.echo(
+        f"{rep.format} model written to {rep.path}: inputs {', '.join(rep.input_names)} (1x3x{h}x{w}), "
+        f"outputs {', '.join(rep.outputs)}; max abs diff vs the original {rep.max_abs_diff:.3g}"
+    )

@@ -57,30 +57,71 @@ def write_submission_zip(bev_dir: Path, out: Path) -> int:
 
 
 @click.command("paper")
-@click.option("--kitti", "kitti", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
-              help="KITTI folder: data_road/ (+ data_road_velodyne/) and the raw drives (<date>/... under --raw).")
-@click.option("--raw", "raw", default=None, type=click.Path(file_okay=False, path_type=Path),
-              help="Root of the raw drives [default: --kitti itself, or KITTI/raw when it exists].")
-@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
-              help="Work folder: mapping, caches, run/, eval.json, pred/, submission_bev.zip.")
-@click.option("--mapping", default=None, type=click.Path(exists=True, dir_okay=False, path_type=Path),
-              help="An existing road-to-raw mapping (skips match-road).")
+@click.option(
+    "--kitti",
+    "kitti",
+    required=True,
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
+    help="KITTI folder: data_road/ (+ data_road_velodyne/) and the raw drives (<date>/... under --raw).",
+)
+@click.option(
+    "--raw",
+    "raw",
+    default=None,
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Root of the raw drives [default: --kitti itself, or KITTI/raw when it exists].",
+)
+@click.option(
+    "--out",
+    required=True,
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Work folder: mapping, caches, run/, eval.json, pred/, submission_bev.zip.",
+)
+@click.option(
+    "--mapping",
+    default=None,
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="An existing road-to-raw mapping (skips match-road).",
+)
 @click.option("--config", "config", default="paper-fusion-sd-n", show_default=True, help="Model configuration.")
 @click.option("--backbone", default="hrnet_w32", show_default=True, help="HRNet backbone.")
-@click.option("--pretrained", default=None, type=click.Path(exists=True, dir_okay=False),
-              help="HRNet ImageNet weights: the official .pth or timm's model.safetensors.")
+@click.option(
+    "--pretrained",
+    default=None,
+    type=click.Path(exists=True, dir_okay=False),
+    help="HRNet ImageNet weights: the official .pth or timm's model.safetensors.",
+)
 @click.option("--epochs", type=click.IntRange(1), default=100, show_default=True)
 @click.option("--batch-size", type=click.IntRange(1), default=4, show_default=True)
 @click.option("--height", type=click.IntRange(32), default=384, show_default=True)
 @click.option("--width", type=click.IntRange(32), default=1280, show_default=True)
 @click.option("--max-steps-per-epoch", type=click.IntRange(1), default=None, help="Cap an epoch (smoke tests).")
 @click.option("--workers", type=click.IntRange(0), default=2, show_default=True, help="DataLoader workers.")
-@click.option("--prep-workers", type=click.IntRange(1), default=1, show_default=True,
-              help="Worker processes of the preprocessing steps.")
+@click.option(
+    "--prep-workers",
+    type=click.IntRange(1),
+    default=1,
+    show_default=True,
+    help="Worker processes of the preprocessing steps.",
+)
 @click.option("--device", default=None, type=click.Choice(["cpu", "cuda"]), help="Default: CUDA when available.")
-def paper(kitti: Path, raw: Path | None, out: Path, mapping: Path | None, config: str, backbone: str,
-          pretrained: str | None, epochs: int, batch_size: int, height: int, width: int,
-          max_steps_per_epoch: int | None, workers: int, prep_workers: int, device: str | None) -> None:
+def paper(
+    kitti: Path,
+    raw: Path | None,
+    out: Path,
+    mapping: Path | None,
+    config: str,
+    backbone: str,
+    pretrained: str | None,
+    epochs: int,
+    batch_size: int,
+    height: int,
+    width: int,
+    max_steps_per_epoch: int | None,
+    workers: int,
+    prep_workers: int,
+    device: str | None,
+) -> None:
     """Reproduce the paper on a KITTI folder: mapping, caches, training, evaluation, BEV submission zip."""
     road_root = kitti / "data_road"
     if not (road_root / "training").is_dir():
@@ -93,8 +134,17 @@ def paper(kitti: Path, raw: Path | None, out: Path, mapping: Path | None, config
     if mapping is None:
         mapping = out / "road_mapping.txt"
         if not mapping.exists():
-            args = ["match-road", "--road-root", str(road_root), "--raw-root", str(raw), "--out", str(mapping),
-                    "--workers", str(prep_workers)]
+            args = [
+                "match-road",
+                "--road-root",
+                str(road_root),
+                "--raw-root",
+                str(raw),
+                "--out",
+                str(mapping),
+                "--workers",
+                str(prep_workers),
+            ]
             if vel.is_dir():
                 args += ["--velodyne-root", str(vel)]
             _run(adi_prep(*args), log)
@@ -102,13 +152,48 @@ def paper(kitti: Path, raw: Path | None, out: Path, mapping: Path | None, config
     for split in ("train", "val", "test"):
         caches[split] = out / f"{split}.h5"
         if not caches[split].exists():
-            _run(adi_prep("road", "--road-root", str(road_root), "--split", split, "--raw-root", str(raw),
-                          "--mapping", str(mapping), "--out", str(caches[split]), "--workers", str(prep_workers)),
-                 log)
+            _run(
+                adi_prep(
+                    "road",
+                    "--road-root",
+                    str(road_root),
+                    "--split",
+                    split,
+                    "--raw-root",
+                    str(raw),
+                    "--mapping",
+                    str(mapping),
+                    "--out",
+                    str(caches[split]),
+                    "--workers",
+                    str(prep_workers),
+                ),
+                log,
+            )
     run_dir = out / "run"
-    train = ["train", "--train", str(caches["train"]), "--val", str(caches["val"]), "--config", config,
-             "--backbone", backbone, "--out", str(run_dir), "--epochs", str(epochs), "--batch-size",
-             str(batch_size), "--height", str(height), "--width", str(width), "--workers", str(workers)]
+    train = [
+        "train",
+        "--train",
+        str(caches["train"]),
+        "--val",
+        str(caches["val"]),
+        "--config",
+        config,
+        "--backbone",
+        backbone,
+        "--out",
+        str(run_dir),
+        "--epochs",
+        str(epochs),
+        "--batch-size",
+        str(batch_size),
+        "--height",
+        str(height),
+        "--width",
+        str(width),
+        "--workers",
+        str(workers),
+    ]
     if (run_dir / "last.pt").exists():
         train.append("--resume")
     if pretrained:
@@ -119,10 +204,34 @@ def paper(kitti: Path, raw: Path | None, out: Path, mapping: Path | None, config
         train += ["--device", device]
     _run(roadseg(*train), log)
     dev = ["--device", device] if device else []
-    _run(roadseg("eval", "--ckpt", str(run_dir / "best.pt"), "--data", str(caches["val"]), "--bev", "--json",
-                 str(out / "eval.json"), *dev), log)
+    _run(
+        roadseg(
+            "eval",
+            "--ckpt",
+            str(run_dir / "best.pt"),
+            "--data",
+            str(caches["val"]),
+            "--bev",
+            "--json",
+            str(out / "eval.json"),
+            *dev,
+        ),
+        log,
+    )
     pred = out / "pred"
-    _run(roadseg("predict", "--ckpt", str(run_dir / "best.pt"), "--data", str(caches["test"]), "--bev", "--out",
-                 str(pred), *dev), log)
+    _run(
+        roadseg(
+            "predict",
+            "--ckpt",
+            str(run_dir / "best.pt"),
+            "--data",
+            str(caches["test"]),
+            "--bev",
+            "--out",
+            str(pred),
+            *dev,
+        ),
+        log,
+    )
     n = write_submission_zip(pred / "bev", out / "submission_bev.zip")
     log(f"{out / 'submission_bev.zip'}: {n} BEV result images for the KITTI road benchmark server")

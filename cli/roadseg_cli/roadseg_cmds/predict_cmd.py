@@ -78,8 +78,9 @@ class _Writer:
         if "road" in pred:
             _write_png(self.out / name, pred["road"])
             if rgb is not None:
-                _write_png(self.out / "overlay" / name, cv2.cvtColor(overlay(rgb, pred["road_prob"]),
-                                                                     cv2.COLOR_RGB2BGR))
+                _write_png(
+                    self.out / "overlay" / name, cv2.cvtColor(overlay(rgb, pred["road_prob"]), cv2.COLOR_RGB2BGR)
+                )
             if self.bev:
                 hom = bev_homography(calib["P2"], calib["R0_rect"], calib["Tr_cam_to_road"])
                 key = (hom.tobytes(), pred["road"].shape)
@@ -90,8 +91,9 @@ class _Writer:
             _write_png(self.out / "depth" / f"{stem}.png", depth_png(pred["depth"]))
         self.count += 1
 
-    def write_panel(self, name: str, rgb: np.ndarray, adi: np.ndarray | None, adi_valid: np.ndarray | None,
-                    pred: dict) -> None:
+    def write_panel(
+        self, name: str, rgb: np.ndarray, adi: np.ndarray | None, adi_valid: np.ndarray | None, pred: dict
+    ) -> None:
         """OUT/panels/<name>: image, the ADI channels and the prediction one above the other, each titled."""
         import cv2
         from adi_prep.cache.export import adi_channel_panels, legend_strip
@@ -101,8 +103,10 @@ class _Writer:
         if adi is not None and adi_valid is not None:
             rows.append(adi_channel_panels(adi, adi_valid))
         if "road_prob" in pred:
-            rows += [legend_strip(W, ["road probability: green tint, alpha = 0.5 x p"]),
-                     overlay(rgb, pred["road_prob"])]
+            rows += [
+                legend_strip(W, ["road probability: green tint, alpha = 0.5 x p"]),
+                overlay(rgb, pred["road_prob"]),
+            ]
         (self.out / "panels").mkdir(exist_ok=True)
         _write_png(self.out / "panels" / name, cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR))
 
@@ -116,25 +120,49 @@ def _check_bev_calib(calib: dict, where: str) -> None:
 @click.command("predict")
 @click.option("--ckpt", required=True, type=click.Path(dir_okay=False), help="Checkpoint (best.pt / last.pt).")
 @click.option("--data", "caches", multiple=True, type=click.Path(dir_okay=False), help="Cache(s) to predict on.")
-@click.option("--drive", "drive", default=None, type=click.Path(file_okay=False),
-              help="A raw KITTI drive (<date>_drive_<n>_sync): preprocessed on the fly.")
+@click.option(
+    "--drive",
+    "drive",
+    default=None,
+    type=click.Path(file_okay=False),
+    help="A raw KITTI drive (<date>_drive_<n>_sync): preprocessed on the fly.",
+)
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Output directory.")
 @click.option("--bev", is_flag=True, help="Also write bird's-eye-view probability PNGs (needs Tr_cam_to_road).")
-@click.option("--batch-size", default=4, show_default=True, type=click.IntRange(1),
-              help="Frames per forward pass (--data).")
-@click.option("--pose-source", default=None, type=click.Choice(["smoother", "filter", "oxts", "groundtruth"]),
-              help="Poses for the temporal ADI of a raw drive (default: the training caches' pose source).")
-@click.option("--adi", "adi_mode", default=None, type=click.Choice(["temporal", "standard", "plard"]),
-              help="ADI of a raw drive (default: the training caches' ADI mode and parameters).")
-@click.option("--prep-workers", type=click.IntRange(0), default=1, show_default=True,
-              help="--drive: worker processes preprocessing frames ahead of the model (streamed); 0 = one after "
-                   "the other in this process.")
-@click.option("--allow-preprocessing-mismatch", is_flag=True,
-              help="Use caches or options preprocessed differently from the model's training caches (the "
-                   "differing parameters are still printed).")
+@click.option(
+    "--batch-size", default=4, show_default=True, type=click.IntRange(1), help="Frames per forward pass (--data)."
+)
+@click.option(
+    "--pose-source",
+    default=None,
+    type=click.Choice(["smoother", "filter", "oxts", "groundtruth"]),
+    help="Poses for the temporal ADI of a raw drive (default: the training caches' pose source).",
+)
+@click.option(
+    "--adi",
+    "adi_mode",
+    default=None,
+    type=click.Choice(["temporal", "standard", "plard"]),
+    help="ADI of a raw drive (default: the training caches' ADI mode and parameters).",
+)
+@click.option(
+    "--prep-workers",
+    type=click.IntRange(0),
+    default=1,
+    show_default=True,
+    help="--drive: worker processes preprocessing frames ahead of the model (streamed); 0 = one after "
+    "the other in this process.",
+)
+@click.option(
+    "--allow-preprocessing-mismatch",
+    is_flag=True,
+    help="Use caches or options preprocessed differently from the model's training caches (the "
+    "differing parameters are still printed).",
+)
 @click.option("--device", default=None, type=click.Choice(["cpu", "cuda"]), help="Default: CUDA when available.")
-def predict(ckpt, caches, drive, out, bev, batch_size, pose_source, adi_mode, prep_workers,
-            allow_preprocessing_mismatch, device) -> None:
+def predict(
+    ckpt, caches, drive, out, bev, batch_size, pose_source, adi_mode, prep_workers, allow_preprocessing_mismatch, device
+) -> None:
     """Write road probability PNGs named as the KITTI benchmark expects, depth PNGs and overlays.
 
     \b
@@ -170,8 +198,7 @@ def predict(ckpt, caches, drive, out, bev, batch_size, pose_source, adi_mode, pr
             extra, what = "", "preprocessing (cache read + resize)"
         else:
             prep = drive_prep_config(loaded, pose_source, adi_mode, allow_preprocessing_mismatch)
-            prep_s, model_s, pose_s = _predict_drive(loaded, Path(drive), writer, prep, bev,
-                                                     prep_workers=prep_workers)
+            prep_s, model_s, pose_s = _predict_drive(loaded, Path(drive), writer, prep, bev, prep_workers=prep_workers)
             extra, what = f"; pose estimation for the drive {pose_s:.2f} s", "preprocessing (read, project, ADI)"
     except DataError as exc:
         raise click.ClickException(str(exc)) from exc
@@ -179,8 +206,10 @@ def predict(ckpt, caches, drive, out, bev, batch_size, pose_source, adi_mode, pr
         lock.release()
     click.echo(f"{writer.count} frames written to {out}")
     if prep_s:
-        click.echo(f"time per frame (median): {what} {statistics.median(prep_s) * 1000:.1f} ms, "
-                   f"model {statistics.median(model_s) * 1000:.1f} ms on {device}{extra}")
+        click.echo(
+            f"time per frame (median): {what} {statistics.median(prep_s) * 1000:.1f} ms, "
+            f"model {statistics.median(model_s) * 1000:.1f} ms on {device}{extra}"
+        )
 
 
 def _predict_caches(loaded, caches: list[str], writer: _Writer, batch_size: int, bev: bool):
@@ -254,8 +283,7 @@ def drive_prep_config(loaded, pose_source: str | None, adi_mode: str | None, all
 
     contract = loaded.preprocessing
     if contract is None:
-        click.echo("warning: the checkpoint predates the preprocessing record: default ADI parameters used",
-                   err=True)
+        click.echo("warning: the checkpoint predates the preprocessing record: default ADI parameters used", err=True)
         contract = {"adi_mode": adi_mode or loaded.cfg.adi_mode, "pose_source": pose_source or "oxts"}
     wanted = dict(contract)
     for key, opt, value in (("pose_source", "--pose-source", pose_source), ("adi_mode", "--adi", adi_mode)):
@@ -321,8 +349,9 @@ def _prepared_frames(jobs: list, prep, workers: int):
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _predict_drive(loaded, drive_path: Path, writer: _Writer, prep, bev: bool, panels: bool = True,
-                   prep_workers: int = 1):
+def _predict_drive(
+    loaded, drive_path: Path, writer: _Writer, prep, bev: bool, panels: bool = True, prep_workers: int = 1
+):
     import torch
     from roadseg_model.data.cache_dataset import frame_inputs
     from roadseg_model.inference import to_native
@@ -340,8 +369,11 @@ def _predict_drive(loaded, drive_path: Path, writer: _Writer, prep, bev: bool, p
         t0 = time.perf_counter()
         temporal = cfg.uses_lidar and prep.adi_mode == "temporal"
         # standard ADI / RGB-only models need no registration of earlier scans: identity poses, standard jobs
-        poses = (drive_poses(drive, prep.pose_source, prep.timestamp_fallback)[0] if temporal
-                 else np.tile(np.eye(4), (len(drive), 1, 1)))
+        poses = (
+            drive_poses(drive, prep.pose_source, prep.timestamp_fallback)[0]
+            if temporal
+            else np.tile(np.eye(4), (len(drive), 1, 1))
+        )
         pose_s = time.perf_counter() - t0
         jobs = drive_frame_jobs(drive, range(len(drive)), poses, prep, labels=False)
     except (KittiFormatError, CacheError, ValueError, FileNotFoundError) as exc:
@@ -361,8 +393,10 @@ def _predict_drive(loaded, drive_path: Path, writer: _Writer, prep, bev: bool, p
             inputs = frame_inputs(rec.rgb, rec.adi, rec.adi_valid, loaded.size, cfg.inputs, loaded.adi_norm)
             t2 = time.perf_counter()
             with torch.no_grad():
-                final = loaded.model(inputs["rgb"].to(loaded.device) if cfg.uses_rgb else None,
-                                     inputs["lidar"].to(loaded.device) if cfg.uses_lidar else None)["final"]
+                final = loaded.model(
+                    inputs["rgb"].to(loaded.device) if cfg.uses_rgb else None,
+                    inputs["lidar"].to(loaded.device) if cfg.uses_lidar else None,
+                )["final"]
             pred = to_native(final, 0, rec.rgb.shape[:2])
             if loaded.device.startswith("cuda"):
                 torch.cuda.synchronize()
@@ -372,11 +406,17 @@ def _predict_drive(loaded, drive_path: Path, writer: _Writer, prep, bev: bool, p
             bar.update(1)
             writer.write(output_name(job.frame_id, ""), pred, rec.rgb, None)
             if panels:
-                writer.write_panel(output_name(job.frame_id, ""), rec.rgb,
-                                   rec.adi.astype(np.float32) if cfg.uses_lidar else None,
-                                   rec.adi_valid if cfg.uses_lidar else None, pred)
+                writer.write_panel(
+                    output_name(job.frame_id, ""),
+                    rec.rgb,
+                    rec.adi.astype(np.float32) if cfg.uses_lidar else None,
+                    rec.adi_valid if cfg.uses_lidar else None,
+                    pred,
+                )
     loop_s = time.perf_counter() - t_loop
-    click.echo(f"streamed: {len(jobs) / loop_s:.2f} frames/s ({loop_s / max(1, len(jobs)) * 1000:.1f} ms per frame "
-               f"with {prep_workers} preprocessing worker(s); preprocessing + model one after the other would be "
-               f"{(sum(prep_s) + sum(model_s)) / max(1, len(jobs)) * 1000:.1f} ms)")
+    click.echo(
+        f"streamed: {len(jobs) / loop_s:.2f} frames/s ({loop_s / max(1, len(jobs)) * 1000:.1f} ms per frame "
+        f"with {prep_workers} preprocessing worker(s); preprocessing + model one after the other would be "
+        f"{(sum(prep_s) + sum(model_s)) / max(1, len(jobs)) * 1000:.1f} ms)"
+    )
     return prep_s, model_s, pose_s

@@ -15,14 +15,36 @@ def _multiple_of_stride(ctx: click.Context, param: click.Parameter, value: int) 
 
 
 @click.command("summary")
-@click.option("--config", "config_name", type=click.Choice(list(CONFIGS)), default="paper-fusion-sd-n",
-              show_default=True, help="Named model configuration (the paper's Table 1 rows).")
-@click.option("--backbone", type=click.Choice(list(BACKBONES)), default=None,
-              help="Backbone instead of the configuration's (default hrnet_w32).")
-@click.option("--height", type=int, default=384, show_default=True, callback=_multiple_of_stride,
-              help="Input height for the MAC count (multiple of 32).")
-@click.option("--width", type=int, default=1280, show_default=True, callback=_multiple_of_stride,
-              help="Input width for the MAC count (multiple of 32).")
+@click.option(
+    "--config",
+    "config_name",
+    type=click.Choice(list(CONFIGS)),
+    default="paper-fusion-sd-n",
+    show_default=True,
+    help="Named model configuration (the paper's Table 1 rows).",
+)
+@click.option(
+    "--backbone",
+    type=click.Choice(list(BACKBONES)),
+    default=None,
+    help="Backbone instead of the configuration's (default hrnet_w32).",
+)
+@click.option(
+    "--height",
+    type=int,
+    default=384,
+    show_default=True,
+    callback=_multiple_of_stride,
+    help="Input height for the MAC count (multiple of 32).",
+)
+@click.option(
+    "--width",
+    type=int,
+    default=1280,
+    show_default=True,
+    callback=_multiple_of_stride,
+    help="Input width for the MAC count (multiple of 32).",
+)
 @click.option("--macs/--no-macs", default=True, show_default=True, help="Count multiply-accumulates.")
 def summary(config_name: str, backbone: str | None, height: int, width: int, macs: bool) -> None:
     """Print parameters per part (each backbone, decoder stages, heads) and MACs for one input.

@@ -10,43 +10,102 @@ from roadseg_cli.options import NON_NEGATIVE, POSITIVE, check_output, run_lock
 
 
 @click.command("train")
-@click.option("--train", "train_caches", multiple=True, required=True, type=click.Path(dir_okay=False),
-              help="Training cache (HDF5); repeat for several.")
-@click.option("--val", "val_caches", multiple=True, required=True, type=click.Path(dir_okay=False),
-              help="Validation cache (HDF5); repeat for several. best.pt is chosen by its MaxF.")
-@click.option("--config", "config_name", default=None, help="Model configuration name (e.g. paper-fusion-sd-n); "
-              "not needed with --resume.")
-@click.option("--out", "run_dir", required=True, type=click.Path(file_okay=False),
-              help="Run directory: config.json, last.pt, best.pt, metrics.csv/json, curves.png.")
+@click.option(
+    "--train",
+    "train_caches",
+    multiple=True,
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="Training cache (HDF5); repeat for several.",
+)
+@click.option(
+    "--val",
+    "val_caches",
+    multiple=True,
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="Validation cache (HDF5); repeat for several. best.pt is chosen by its MaxF.",
+)
+@click.option(
+    "--config",
+    "config_name",
+    default=None,
+    help="Model configuration name (e.g. paper-fusion-sd-n); not needed with --resume.",
+)
+@click.option(
+    "--out",
+    "run_dir",
+    required=True,
+    type=click.Path(file_okay=False),
+    help="Run directory: config.json, last.pt, best.pt, metrics.csv/json, curves.png.",
+)
 @click.option("--epochs", default=100, show_default=True, type=click.IntRange(1))
 @click.option("--batch-size", default=4, show_default=True, type=click.IntRange(1), help="Per process.")
 @click.option("--lr", default=1e-4, show_default=True, type=POSITIVE, help="Adam learning rate (poly schedule, 0.9).")
 @click.option("--weight-decay", default=1e-4, show_default=True, type=NON_NEGATIVE)
 @click.option("--backbone", default=None, help="Override the configuration's backbone (e.g. hrnet_w18_small_v2).")
-@click.option("--pretrained", default=None, type=click.Path(dir_okay=False),
-              help="Official HRNet ImageNet checkpoint for the backbone(s), loaded with weights_only=True.")
+@click.option(
+    "--pretrained",
+    default=None,
+    type=click.Path(dir_okay=False),
+    help="Official HRNet ImageNet checkpoint for the backbone(s), loaded with weights_only=True.",
+)
 @click.option("--alpha", default=None, type=NON_NEGATIVE, help="Override the LiDAR fusion weight alpha.")
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--amp/--no-amp", default=False, show_default=True, help="Mixed precision (CUDA only).")
 @click.option("--workers", default=2, show_default=True, type=click.IntRange(0), help="DataLoader worker processes.")
-@click.option("--height", default=384, show_default=True, type=click.IntRange(32),
-              help="Network input height (multiple of 32).")
-@click.option("--width", default=1280, show_default=True, type=click.IntRange(32),
-              help="Network input width (multiple of 32).")
+@click.option(
+    "--height", default=384, show_default=True, type=click.IntRange(32), help="Network input height (multiple of 32)."
+)
+@click.option(
+    "--width", default=1280, show_default=True, type=click.IntRange(32), help="Network input width (multiple of 32)."
+)
 @click.option("--flip/--no-flip", default=True, show_default=True, help="Random horizontal flips.")
 @click.option("--max-steps-per-epoch", default=None, type=click.IntRange(1), help="Cap the iterations of an epoch.")
-@click.option("--checkpoint-every", default=None, type=click.IntRange(1),
-              help="Also write last.pt every N steps inside an epoch (Ctrl-C/SIGTERM always save the current step).")
-@click.option("--precise-bn-batches", default=32, show_default=True, type=click.IntRange(0),
-              help="Recompute BatchNorm statistics over this many training batches before each validation "
-                   "(HRNet's BN momentum 0.01 lags in short runs); 0 = off.")
-@click.option("--resume", is_flag=True, help="Continue the run in --out from its last.pt (exactly; --epochs may "
-              "be raised).")
+@click.option(
+    "--checkpoint-every",
+    default=None,
+    type=click.IntRange(1),
+    help="Also write last.pt every N steps inside an epoch (Ctrl-C/SIGTERM always save the current step).",
+)
+@click.option(
+    "--precise-bn-batches",
+    default=32,
+    show_default=True,
+    type=click.IntRange(0),
+    help="Recompute BatchNorm statistics over this many training batches before each validation "
+    "(HRNet's BN momentum 0.01 lags in short runs); 0 = off.",
+)
+@click.option(
+    "--resume", is_flag=True, help="Continue the run in --out from its last.pt (exactly; --epochs may be raised)."
+)
 @click.option("--device", default=None, type=click.Choice(["cpu", "cuda"]), help="Default: CUDA when available.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def train(train_caches, val_caches, config_name, run_dir, epochs, batch_size, lr, weight_decay, backbone,
-          pretrained, alpha, seed, amp, workers, height, width, flip, max_steps_per_epoch, checkpoint_every,
-          precise_bn_batches, resume, device, quiet) -> None:
+def train(
+    train_caches,
+    val_caches,
+    config_name,
+    run_dir,
+    epochs,
+    batch_size,
+    lr,
+    weight_decay,
+    backbone,
+    pretrained,
+    alpha,
+    seed,
+    amp,
+    workers,
+    height,
+    width,
+    flip,
+    max_steps_per_epoch,
+    checkpoint_every,
+    precise_bn_batches,
+    resume,
+    device,
+    quiet,
+) -> None:
     """Train with Adam + poly schedule, validating each epoch with the KITTI devkit metrics.
 
     Run it under `torchrun --nproc_per_node N` for DistributedDataParallel (NCCL on GPUs, gloo on CPU).
@@ -70,16 +129,36 @@ def train(train_caches, val_caches, config_name, run_dir, epochs, batch_size, lr
             if not config_name:
                 raise click.ClickException("--config is required (unless --resume)")
             model_cfg = get_config(config_name, backbone=backbone, alpha=alpha)
-        tcfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, weight_decay=weight_decay, seed=seed,
-                           amp=amp, workers=workers, height=height, width=width, flip=flip,
-                           max_steps_per_epoch=max_steps_per_epoch, checkpoint_every=checkpoint_every,
-                           precise_bn_batches=precise_bn_batches)
+        tcfg = TrainConfig(
+            epochs=epochs,
+            batch_size=batch_size,
+            lr=lr,
+            weight_decay=weight_decay,
+            seed=seed,
+            amp=amp,
+            workers=workers,
+            height=height,
+            width=width,
+            flip=flip,
+            max_steps_per_epoch=max_steps_per_epoch,
+            checkpoint_every=checkpoint_every,
+            precise_bn_batches=precise_bn_batches,
+        )
     except ValueError as exc:
         raise click.ClickException(str(exc)) from exc
     lock = run_lock(Path(run_dir) / "run")
     try:
-        result = run_train(model_cfg, tcfg, list(train_caches), list(val_caches), run_dir, resume=resume,
-                           pretrained=pretrained, progress=not quiet, device=device)
+        result = run_train(
+            model_cfg,
+            tcfg,
+            list(train_caches),
+            list(val_caches),
+            run_dir,
+            resume=resume,
+            pretrained=pretrained,
+            progress=not quiet,
+            device=device,
+        )
     except (TrainingError, CheckpointError, DataError, PretrainedLoadError) as exc:
         raise click.ClickException(str(exc)) from exc
     except KeyboardInterrupt as exc:  # TrainingInterrupted says where it stopped; a second Ctrl-C is a bare one

@@ -66,8 +66,16 @@ def _max_diff(a: tuple[torch.Tensor, ...], b: tuple[torch.Tensor, ...]) -> float
     return max(float((x.float() - y.float()).abs().max()) for x, y in zip(a, b, strict=True))
 
 
-def export_model(model: nn.Module, cfg: ModelConfig, out: str | Path, fmt: str = "torchscript",
-                 height: int = 384, width: int = 1280, tol: float = 1e-4, meta: dict | None = None) -> ExportReport:
+def export_model(
+    model: nn.Module,
+    cfg: ModelConfig,
+    out: str | Path,
+    fmt: str = "torchscript",
+    height: int = 384,
+    width: int = 1280,
+    tol: float = 1e-4,
+    meta: dict | None = None,
+) -> ExportReport:
     """Trace ``model`` at (height, width), write it atomically to ``out`` and verify it on a second sample."""
     if fmt not in FORMATS:
         raise ExportError(f"format must be one of {FORMATS}, got {fmt!r}")
@@ -88,9 +96,18 @@ def export_model(model: nn.Module, cfg: ModelConfig, out: str | Path, fmt: str =
         if fmt == "torchscript":
             with torch.no_grad():
                 traced = torch.jit.trace(wrapper, trace_in, check_trace=False)
-            extra = {"roadseg.json": json.dumps({"model": cfg.to_dict(), "inputs": list(names),
-                                                 "outputs": list(cfg.tasks), "height": height, "width": width,
-                                                 **(meta or {})})}
+            extra = {
+                "roadseg.json": json.dumps(
+                    {
+                        "model": cfg.to_dict(),
+                        "inputs": list(names),
+                        "outputs": list(cfg.tasks),
+                        "height": height,
+                        "width": width,
+                        **(meta or {}),
+                    }
+                )
+            }
             torch.jit.save(traced, str(tmp), _extra_files=extra)
             loaded = torch.jit.load(str(tmp), map_location="cpu")
             with torch.no_grad():
@@ -112,8 +129,10 @@ def require_onnx() -> None:
     try:
         import onnx  # noqa: F401
     except ImportError as exc:
-        raise ExportError("ONNX export needs the 'onnx' package (pip install 'roadseg3mt[onnx]'); "
-                          "--format torchscript works without it") from exc
+        raise ExportError(
+            "ONNX export needs the 'onnx' package (pip install 'roadseg3mt[onnx]'); "
+            "--format torchscript works without it"
+        ) from exc
     try:
         import onnxruntime  # noqa: F401
     except ImportError as exc:
@@ -122,9 +141,17 @@ def require_onnx() -> None:
 
 def _export_onnx(wrapper: nn.Module, trace_in, check_in, names, cfg: ModelConfig, tmp: Path):
     import onnxruntime as ort
+
     with torch.no_grad():
-        torch.onnx.export(wrapper, trace_in, str(tmp), input_names=list(names), output_names=list(cfg.tasks),
-                          opset_version=17, dynamo=False)
+        torch.onnx.export(
+            wrapper,
+            trace_in,
+            str(tmp),
+            input_names=list(names),
+            output_names=list(cfg.tasks),
+            opset_version=17,
+            dynamo=False,
+        )
     import onnx as _onnx
 
     _onnx.checker.check_model(str(tmp))

@@ -25,8 +25,12 @@ ENGINES = ("eager", "folded", "channels_last", "bf16", "compiled")
 
 
 def _foldable(conv: nn.Module, bn: nn.Module) -> bool:
-    return (isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d) and bn.track_running_stats
-            and conv.out_channels == bn.num_features)
+    return (
+        isinstance(conv, nn.Conv2d)
+        and isinstance(bn, nn.BatchNorm2d)
+        and bn.track_running_stats
+        and conv.out_channels == bn.num_features
+    )
 
 
 def fold_batchnorm(model: nn.Module) -> tuple[nn.Module, int]:
@@ -97,6 +101,7 @@ def make_engine(model: nn.Module, name: str, device: str = "cpu") -> Engine:
 
 def _runner(model: Callable[..., Any], memory_format, bf16: bool, device: str = "cpu"):
     """The inference closure: no grad, optional NHWC inputs and bf16 autocast; outputs back in fp32."""
+
     def run(rgb: Tensor | None, lidar: Tensor | None) -> dict[str, Tensor]:
         if memory_format is not None:
             rgb = rgb.contiguous(memory_format=memory_format) if rgb is not None else None
@@ -117,5 +122,7 @@ def road_probability(final: dict[str, Tensor]) -> Tensor:
 def compare_outputs(ref: dict[str, Tensor], other: dict[str, Tensor], threshold: float = 0.5) -> dict[str, float]:
     """Largest |road probability difference| and the fraction of pixels on the same side of ``threshold``."""
     a, b = road_probability(ref), road_probability(other)
-    return {"max_abs_prob_diff": float((a - b).abs().max()),
-            "threshold_agreement": float(((a >= threshold) == (b >= threshold)).float().mean())}
+    return {
+        "max_abs_prob_diff": float((a - b).abs().max()),
+        "threshold_agreement": float(((a >= threshold) == (b >= threshold)).float().mean()),
+    }

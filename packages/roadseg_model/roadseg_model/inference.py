@@ -61,8 +61,9 @@ def load_model(path: str | Path, device: str = "cpu") -> LoadedModel:
 
 def dataset_for(loaded: LoadedModel, paths: list[str | Path], targets: bool = True) -> CacheDataset:
     """A CacheDataset over ``paths`` with the checkpoint's network size, modality and ADI normalisation."""
-    return CacheDataset(paths, size=loaded.size, flip=False, modality=loaded.cfg.inputs, adi_norm=loaded.adi_norm,
-                        targets=targets)
+    return CacheDataset(
+        paths, size=loaded.size, flip=False, modality=loaded.cfg.inputs, adi_norm=loaded.adi_norm, targets=targets
+    )
 
 
 @torch.no_grad()
@@ -90,8 +91,13 @@ def to_native(final: dict[str, torch.Tensor], i: int, size: tuple[int, int]) -> 
     return out
 
 
-def iterate_predictions(loaded: LoadedModel, dataset: CacheDataset, batch_size: int = 4, workers: int = 0,
-                        on_batch: Callable[[int], None] | None = None):
+def iterate_predictions(
+    loaded: LoadedModel,
+    dataset: CacheDataset,
+    batch_size: int = 4,
+    workers: int = 0,
+    on_batch: Callable[[int], None] | None = None,
+):
     """Yield (dataset index, native-size outputs) for every frame, in order."""
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=workers)
     for batch in loader:
@@ -103,9 +109,16 @@ def iterate_predictions(loaded: LoadedModel, dataset: CacheDataset, batch_size: 
             on_batch(len(batch["index"]))
 
 
-def evaluate_dataset(model: nn.Module, cfg: ModelConfig, dataset: CacheDataset, device: str = "cpu",
-                     batch_size: int = 4, bev: bool = False, workers: int = 0,
-                     on_batch: Callable[[int], None] | None = None) -> dict[str, Any]:
+def evaluate_dataset(
+    model: nn.Module,
+    cfg: ModelConfig,
+    dataset: CacheDataset,
+    device: str = "cpu",
+    batch_size: int = 4,
+    bev: bool = False,
+    workers: int = 0,
+    on_batch: Callable[[int], None] | None = None,
+) -> dict[str, Any]:
     """Devkit metrics per category and overall (perspective, and BEV with ``bev``), SILog and normal errors.
 
     The result has the JSON layout of `roadseg eval` (issue 6): {"perspective": {...}, "bev": {...},
@@ -127,8 +140,10 @@ def evaluate_dataset(model: nn.Module, cfg: ModelConfig, dataset: CacheDataset, 
                 if bev:
                     c = dataset.calib(idx)
                     if "Tr_cam_to_road" not in c:
-                        raise MetricError(f"{dataset.source(idx)[0]}: frame {dataset.frame_ids[idx]} has no "
-                                          "calib/Tr_cam_to_road: BEV evaluation needs it")
+                        raise MetricError(
+                            f"{dataset.source(idx)[0]}: frame {dataset.frame_ids[idx]} has no "
+                            "calib/Tr_cam_to_road: BEV evaluation needs it"
+                        )
                     try:
                         hom = bev_homography(c["P2"], c["R0_rect"], c["Tr_cam_to_road"])
                     except MetricError as exc:
@@ -164,5 +179,13 @@ def _named(res: dict[str, dict[str, float]]) -> dict[str, dict[str, float]]:
     return {k: v for k, v in res.items() if k != "all"}
 
 
-__all__ = ["LoadedModel", "load_model", "dataset_for", "forward_batch", "to_native", "iterate_predictions",
-           "evaluate_dataset", "label_to_bev"]
+__all__ = [
+    "LoadedModel",
+    "load_model",
+    "dataset_for",
+    "forward_batch",
+    "to_native",
+    "iterate_predictions",
+    "evaluate_dataset",
+    "label_to_bev",
+]

@@ -42,8 +42,7 @@ def depth_loss(pred: Tensor, depth: Tensor) -> Tensor:
     """Mean |pred - depth| over pixels with depth > 0 (and finite); 0 when there are none."""
     pred, depth = pred.float(), depth.float()
     valid = torch.isfinite(depth) & (depth > 0)
-    diff = torch.where(valid, (pred - torch.where(valid, depth, torch.zeros_like(depth))).abs(),
-                       torch.zeros_like(pred))
+    diff = torch.where(valid, (pred - torch.where(valid, depth, torch.zeros_like(depth))).abs(), torch.zeros_like(pred))
     return diff.sum() / valid.sum().clamp(min=1)
 
 

@@ -77,8 +77,9 @@ class ModelConfig:
         if self.inputs not in INPUTS:
             raise ValueError(f"config {self.name}: inputs must be one of {INPUTS}, got {self.inputs!r}")
         if self.backbone not in BACKBONES:
-            raise ValueError(f"config {self.name}: unknown backbone {self.backbone!r}; choose one of "
-                             f"{', '.join(BACKBONES)}")
+            raise ValueError(
+                f"config {self.name}: unknown backbone {self.backbone!r}; choose one of {', '.join(BACKBONES)}"
+            )
         if self.adi_mode not in ADI_MODES:
             raise ValueError(f"config {self.name}: adi_mode must be one of {ADI_MODES}, got {self.adi_mode!r}")
         set_(self, "alpha", float(self.alpha))
@@ -131,9 +132,13 @@ def _paper_configs() -> dict[str, ModelConfig]:
         for key, inp in inputs.items():
             name = f"paper-{key}-{row}"
             configs[name] = ModelConfig(name=name, inputs=inp, tasks=tasks, aux_tasks=aux)
-    configs["paper-fusion-sd-n-standard"] = ModelConfig(name="paper-fusion-sd-n-standard", inputs="rgb+lidar",
-                                                        tasks=("S", "D"), aux_tasks=("S", "D", "N"),
-                                                        adi_mode="standard")
+    configs["paper-fusion-sd-n-standard"] = ModelConfig(
+        name="paper-fusion-sd-n-standard",
+        inputs="rgb+lidar",
+        tasks=("S", "D"),
+        aux_tasks=("S", "D", "N"),
+        adi_mode="standard",
+    )
     return configs
 
 
@@ -146,11 +151,17 @@ def _cityscapes_configs() -> dict[str, ModelConfig]:
     Their "lidar" input is the stereo-depth image of `adi-prep cityscapes` (cache attribute lidar_modality
     'depth'): the ADI of one frame's back-projected depth in all three channels, hence adi_mode 'standard'.
     """
-    rows = {"city-rgb-s": ("rgb", ("S",), ("S",)), "city-rgb-sd-n": ("rgb", ("S", "D"), ("S", "D", "N")),
-            "city-fusion-sn-n": ("rgb+lidar", ("S", "N"), ("S", "D", "N"))}
-    return {name: ModelConfig(name=name, inputs=inp, tasks=tasks, aux_tasks=aux,
-                              adi_mode="temporal" if inp == "rgb" else "standard")
-            for name, (inp, tasks, aux) in rows.items()}
+    rows = {
+        "city-rgb-s": ("rgb", ("S",), ("S",)),
+        "city-rgb-sd-n": ("rgb", ("S", "D"), ("S", "D", "N")),
+        "city-fusion-sn-n": ("rgb+lidar", ("S", "N"), ("S", "D", "N")),
+    }
+    return {
+        name: ModelConfig(
+            name=name, inputs=inp, tasks=tasks, aux_tasks=aux, adi_mode="temporal" if inp == "rgb" else "standard"
+        )
+        for name, (inp, tasks, aux) in rows.items()
+    }
 
 
 CONFIGS.update(_cityscapes_configs())
@@ -191,9 +202,11 @@ class RoadSegNet(nn.Module):
             raise ValueError(f"{what} input must be a normalised float tensor, got {x.dtype}")
         h, w = x.shape[-2:]
         if h % STRIDE or w % STRIDE or h == 0 or w == 0:
-            raise ValueError(f"{what} input size {h}x{w} is not a multiple of {STRIDE} in height and width "
-                             f"(HRNet's 1/32 branch); resize or pad, e.g. to {max(1, round(h / STRIDE)) * STRIDE}x"
-                             f"{max(1, round(w / STRIDE)) * STRIDE}")
+            raise ValueError(
+                f"{what} input size {h}x{w} is not a multiple of {STRIDE} in height and width "
+                f"(HRNet's 1/32 branch); resize or pad, e.g. to {max(1, round(h / STRIDE)) * STRIDE}x"
+                f"{max(1, round(w / STRIDE)) * STRIDE}"
+            )
 
     def forward(self, rgb: Tensor | None = None, lidar: Tensor | None = None) -> dict[str, Any]:
         """{'final': {task: logits/values at the input size}, 'initial': {scale 0..3: {aux task: prediction}}}."""

@@ -47,8 +47,10 @@ class ModelSummary:
             out.append(f"{p.name:<28} {p.parameters:>14,} {macs:>10}")
         if self.total_macs is not None:
             out.append("")
-            out.append(f"multiply-accumulates: {self.total_macs} ({self.total_macs / 1e9:.2f} G; torch FlopCounterMode"
-                       " FLOPs / 2: convolutions and linear layers)")
+            out.append(
+                f"multiply-accumulates: {self.total_macs} ({self.total_macs / 1e9:.2f} G; torch FlopCounterMode"
+                " FLOPs / 2: convolutions and linear layers)"
+            )
         out.append(f"total parameters: {self.total_parameters}")
         return out
 
@@ -84,7 +86,7 @@ def count_macs(model: RoadSegNet, height: int, width: int, device: str | torch.d
     macs = {"": counter.get_total_flops() // 2}
     for name, per_op in flops.items():
         if name.startswith(root + "."):
-            macs[name[len(root) + 1:]] = sum(per_op.values()) // 2
+            macs[name[len(root) + 1 :]] = sum(per_op.values()) // 2
     return macs
 
 
@@ -95,8 +97,9 @@ def _part_macs(counts: dict[str, int], path: str, module: nn.Module) -> int:
     return sum(_part_macs(counts, f"{path}.{name}", child) for name, child in module.named_children())
 
 
-def summarize(cfg: ModelConfig, height: int = 384, width: int = 1280, macs: bool = True,
-              on_meta: bool = True) -> ModelSummary:
+def summarize(
+    cfg: ModelConfig, height: int = 384, width: int = 1280, macs: bool = True, on_meta: bool = True
+) -> ModelSummary:
     """Build the model of ``cfg`` and count parameters per part and (optionally) MACs for a HxW input."""
     if height % STRIDE or width % STRIDE or height <= 0 or width <= 0:
         raise ValueError(f"height and width must be positive multiples of {STRIDE}, got {height}x{width}")

@@ -27,19 +27,35 @@ from adi_prep.readers import (
 )
 
 # The real 2011_09_26 calibration (reference.md §1; shared/kitti_samples/raw/2011_09_26).
-P_RECT_02 = np.array([[7.215377e02, 0.0, 6.095593e02, 4.485728e01],
-                      [0.0, 7.215377e02, 1.728540e02, 2.163791e-01],
-                      [0.0, 0.0, 1.0, 2.745884e-03]])
-R_RECT_00 = np.array([[9.999239e-01, 9.837760e-03, -7.445048e-03],
-                      [-9.869795e-03, 9.999421e-01, -4.278459e-03],
-                      [7.402527e-03, 4.351614e-03, 9.999631e-01]])
-VELO_TO_CAM_R = np.array([[7.533745e-03, -9.999714e-01, -6.166020e-04],
-                          [1.480249e-02, 7.280733e-04, -9.998902e-01],
-                          [9.998621e-01, 7.523790e-03, 1.480755e-02]])
+P_RECT_02 = np.array(
+    [
+        [7.215377e02, 0.0, 6.095593e02, 4.485728e01],
+        [0.0, 7.215377e02, 1.728540e02, 2.163791e-01],
+        [0.0, 0.0, 1.0, 2.745884e-03],
+    ]
+)
+R_RECT_00 = np.array(
+    [
+        [9.999239e-01, 9.837760e-03, -7.445048e-03],
+        [-9.869795e-03, 9.999421e-01, -4.278459e-03],
+        [7.402527e-03, 4.351614e-03, 9.999631e-01],
+    ]
+)
+VELO_TO_CAM_R = np.array(
+    [
+        [7.533745e-03, -9.999714e-01, -6.166020e-04],
+        [1.480249e-02, 7.280733e-04, -9.998902e-01],
+        [9.998621e-01, 7.523790e-03, 1.480755e-02],
+    ]
+)
 VELO_TO_CAM_T = np.array([-4.069766e-03, -7.631618e-02, -2.717806e-01])
-IMU_TO_VELO_R = np.array([[9.999976e-01, 7.553071e-04, -2.035826e-03],
-                          [-7.854027e-04, 9.998898e-01, -1.482298e-02],
-                          [2.024406e-03, 1.482454e-02, 9.998881e-01]])
+IMU_TO_VELO_R = np.array(
+    [
+        [9.999976e-01, 7.553071e-04, -2.035826e-03],
+        [-7.854027e-04, 9.998898e-01, -1.482298e-02],
+        [2.024406e-03, 1.482454e-02, 9.998881e-01],
+    ]
+)
 IMU_TO_VELO_T = np.array([-8.086759e-01, 3.195559e-01, -7.997231e-01])
 VELO_HEIGHT = 1.73  # m above the ground
 
@@ -93,15 +109,18 @@ def true_poses(cfg: FakeDriveConfig) -> np.ndarray:
     return out
 
 
-BOXES = np.array([  # static boxes (xmin, xmax, ymin, ymax, zmin, zmax), world frame
-    [12.0, 16.5, 3.5, 5.3, 0.0, 1.5],  # a parked car
-    [25.0, 29.0, -5.5, -3.7, 0.0, 1.6],
-    [40.0, 41.0, 4.5, 5.5, 0.0, 3.0],  # a kiosk
-])
+BOXES = np.array(
+    [  # static boxes (xmin, xmax, ymin, ymax, zmin, zmax), world frame
+        [12.0, 16.5, 3.5, 5.3, 0.0, 1.5],  # a parked car
+        [25.0, 29.0, -5.5, -3.7, 0.0, 1.6],
+        [40.0, 41.0, 4.5, 5.5, 0.0, 3.0],  # a kiosk
+    ]
+)
 
 
-def cast(origins: np.ndarray, dirs: np.ndarray, wall_y: float, max_range: float = 80.0
-         ) -> tuple[np.ndarray, np.ndarray]:
+def cast(
+    origins: np.ndarray, dirs: np.ndarray, wall_y: float, max_range: float = 80.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Distance along each unit ray to the first surface (ground, walls, boxes) and the surface id (-1 = none)."""
     n = dirs.shape[0]
     t = np.full(n, np.inf)
@@ -133,8 +152,7 @@ def scan(T_world_velo: np.ndarray, cfg: FakeDriveConfig, rng: np.random.Generato
         elev = np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.8, 32)])
     else:
         elev = np.linspace(2.0, -24.8, cfg.n_beams)
-    el, az = np.meshgrid(np.deg2rad(elev), np.linspace(-np.pi, np.pi, cfg.n_azimuth, endpoint=False),
-                         indexing="ij")
+    el, az = np.meshgrid(np.deg2rad(elev), np.linspace(-np.pi, np.pi, cfg.n_azimuth, endpoint=False), indexing="ij")
     d_velo = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1).reshape(-1, 3)
     R, o = T_world_velo[:3, :3], T_world_velo[:3, 3]
     d_world = d_velo @ R.T
@@ -157,8 +175,9 @@ def camera_rays(P: np.ndarray, H: int, W: int, T_world_cam: np.ndarray) -> tuple
     return np.broadcast_to(T_world_cam[:3, 3], d_world.shape), d_world
 
 
-def write_fake_drive(root: str | Path, cfg: FakeDriveConfig | None = None, date: str = "2011_09_26",
-                     number: int = 99) -> Path:
+def write_fake_drive(
+    root: str | Path, cfg: FakeDriveConfig | None = None, date: str = "2011_09_26", number: int = 99
+) -> Path:
     """Write ``<root>/<date>/<date>_drive_<number>_sync`` with scans, images, OXTS, calib and ground truth."""
     cfg = cfg or FakeDriveConfig()
     rng = np.random.default_rng(cfg.seed)
@@ -175,10 +194,8 @@ def write_fake_drive(root: str | Path, cfg: FakeDriveConfig | None = None, date:
         cam[f"R_rect_0{c}"] = R_RECT_00
         cam[f"P_rect_0{c}"] = P2 if c == 2 else np.hstack([P2[:, :3], np.zeros((3, 1))])
     write_calib_file(date_dir / "calib_cam_to_cam.txt", cam)
-    write_calib_file(date_dir / "calib_velo_to_cam.txt", {"calib_time": "fake", "R": VELO_TO_CAM_R,
-                                                          "T": VELO_TO_CAM_T})
-    write_calib_file(date_dir / "calib_imu_to_velo.txt", {"calib_time": "fake", "R": IMU_TO_VELO_R,
-                                                          "T": IMU_TO_VELO_T})
+    write_calib_file(date_dir / "calib_velo_to_cam.txt", {"calib_time": "fake", "R": VELO_TO_CAM_R, "T": VELO_TO_CAM_T})
+    write_calib_file(date_dir / "calib_imu_to_velo.txt", {"calib_time": "fake", "R": IMU_TO_VELO_R, "T": IMU_TO_VELO_T})
     poses = true_poses(cfg)
     T_vi = T_velo_imu()
     T_cam_velo = np.eye(4)
@@ -201,8 +218,7 @@ def write_fake_drive(root: str | Path, cfg: FakeDriveConfig | None = None, date:
         shade = np.choose(np.clip(sid + 1, 0, 6), [200, 90, 150, 160, 60, 70, 80]).astype(np.uint8)
         img = np.stack([shade, shade, np.where(road, 120, shade).astype(np.uint8)], -1).reshape(H, W, 3)
         write_image(drive / "image_02" / "data" / f"{k:010d}.png", img)
-        write_image(drive / "groundtruth" / "road_mask" / f"{k:010d}.png",
-                    (road.reshape(H, W) * 255).astype(np.uint8))
+        write_image(drive / "groundtruth" / "road_mask" / f"{k:010d}.png", (road.reshape(H, W) * 255).astype(np.uint8))
     for sensor in ("velodyne_points", "image_02", "oxts"):
         write_timestamps(drive / sensor / "timestamps.txt", stamps)
     write_poses_txt(drive / "groundtruth" / "poses_imu.txt", poses)

@@ -62,8 +62,9 @@ class SimDrive:
     gyro_bias: np.ndarray
 
 
-def imu_profile(t: np.ndarray, speed0: float, L: float, h: float, manoeuvres: bool = True
-                ) -> tuple[np.ndarray, np.ndarray]:
+def imu_profile(
+    t: np.ndarray, speed0: float, L: float, h: float, manoeuvres: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
     """Clean FRD specific force and angular rate (N, 3) of a car: speed-ups, slow-downs and constant-rate turns."""
     n = t.shape[0]
     a_fwd = np.zeros(n)

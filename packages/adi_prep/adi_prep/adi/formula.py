@@ -68,9 +68,14 @@ def index_workspace(height: int, width: int, window_h: int, window_w: int) -> np
     return np.full((height + 2 * (window_h // 2)) * (width + 2 * (window_w // 2)), -1, dtype=np.int32)
 
 
-def window_pairs(proj: Projection, window_h: int, window_w: int, max_3d_dist_m: float,
-                 max_3d_dist_rel: float, workspace: np.ndarray | None = None
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def window_pairs(
+    proj: Projection,
+    window_h: int,
+    window_w: int,
+    max_3d_dist_m: float,
+    max_3d_dist_rel: float,
+    workspace: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """All correlated neighbour pairs (p, q) of a projection, each unordered pair once.
 
     Returns p, q (int64 indices into the projection's points), the index of each pair's window offset and the
@@ -97,8 +102,12 @@ def window_pairs(proj: Projection, window_h: int, window_w: int, max_3d_dist_m: 
     v0 = int(proj.v.min())
     size = (int(proj.v.max()) - v0 + 1 + 2 * ry) * Wp
     dt, empty_val = (np.uint16, 65535) if K < 65535 else (np.int32, -1)
-    if workspace is not None and workspace.dtype == np.int32 and workspace.ndim == 1 and \
-            workspace.nbytes >= size * np.dtype(dt).itemsize:
+    if (
+        workspace is not None
+        and workspace.dtype == np.int32
+        and workspace.ndim == 1
+        and workspace.nbytes >= size * np.dtype(dt).itemsize
+    ):
         index_img = workspace.view(dt)[:size]  # all -1 int32 = all 65535 uint16: empty either way
     else:
         index_img = np.full(size, empty_val, dtype=dt)
@@ -120,8 +129,8 @@ def window_pairs(proj: Projection, window_h: int, window_w: int, max_3d_dist_m: 
     ps, qs, offs = [], [], []
     for g0 in range(0, lin_off.shape[0], group):
         hits, nbs, counts = [], [], []
-        for o in lin_off[g0:g0 + group]:
-            nb = index_img[int(o) + base:][plin_b]
+        for o in lin_off[g0 : g0 + group]:
+            nb = index_img[int(o) + base :][plin_b]
             hit = np.flatnonzero(nb != empty_val)
             hits.append(hit)
             nbs.append(nb.take(hit))
@@ -144,17 +153,21 @@ def window_pairs(proj: Projection, window_h: int, window_w: int, max_3d_dist_m: 
         qs.append(qn.take(ok))
         offs.append(np.repeat(np.arange(g0, g0 + len(counts)), counts).take(ok))
     index_img[plin] = empty_val  # leave the workspace empty for the next call
-    return (np.concatenate(ps).astype(np.int64, copy=False), np.concatenate(qs).astype(np.int64, copy=False),
-            np.concatenate(offs), offsets)
+    return (
+        np.concatenate(ps).astype(np.int64, copy=False),
+        np.concatenate(qs).astype(np.int64, copy=False),
+        np.concatenate(offs),
+        offsets,
+    )
 
 
-def adi_values(proj: Projection, params: AdiParams | None = None, workspace: np.ndarray | None = None
-               ) -> np.ndarray:
+def adi_values(proj: Projection, params: AdiParams | None = None, workspace: np.ndarray | None = None) -> np.ndarray:
     """Unscaled V (m/px, float32) of every point of the projection: the fast, vectorised version."""
     params = params or AdiParams()
     K = len(proj)
-    p, q, off_index, offsets = window_pairs(proj, params.window_h, params.window_w, params.max_3d_dist_m,
-                                            params.max_3d_dist_rel, workspace)
+    p, q, off_index, offsets = window_pairs(
+        proj, params.window_h, params.window_w, params.max_3d_dist_m, params.max_3d_dist_rel, workspace
+    )
     inv_dist = (1.0 / np.sqrt((offsets**2).sum(axis=1))).astype(np.float32)
     z = np.ascontiguousarray(proj.xyz[:, 2])
     val = np.abs(z[p] - z[q]) * inv_dist[off_index]

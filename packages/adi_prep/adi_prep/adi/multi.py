@@ -18,16 +18,25 @@ from adi_prep.geometry.projection import Projection, project_to_image
 ADI_MODES = ("temporal", "standard", "plard")
 
 
-def project_channels(scans: Sequence[np.ndarray], transforms: Sequence[np.ndarray | None], P_velo_to_img: np.ndarray,
-                     height: int, width: int, params: AdiParams | None = None) -> list[Projection]:
+def project_channels(
+    scans: Sequence[np.ndarray],
+    transforms: Sequence[np.ndarray | None],
+    P_velo_to_img: np.ndarray,
+    height: int,
+    width: int,
+    params: AdiParams | None = None,
+) -> list[Projection]:
     """Register (T_velo(t)<-velo(s), None = identity) and project each scan; one projection per channel."""
     params = params or AdiParams()
-    return [project_to_image(s, P_velo_to_img, height, width, T_t_s=T, min_depth=params.min_depth)
-            for s, T in zip(scans, transforms, strict=True)]
+    return [
+        project_to_image(s, P_velo_to_img, height, width, T_t_s=T, min_depth=params.min_depth)
+        for s, T in zip(scans, transforms, strict=True)
+    ]
 
 
-def channels_adi(projections: Sequence[Projection], params: AdiParams | None = None, dtype=np.float32
-                 ) -> tuple[np.ndarray, np.ndarray]:
+def channels_adi(
+    projections: Sequence[Projection], params: AdiParams | None = None, dtype=np.float32
+) -> tuple[np.ndarray, np.ndarray]:
     """Stack the scaled ADIs of the projections: (H, W, C) ``dtype`` in [0, 1] and the (H, W, C) validity mask.
 
     Identical projection objects (the start-of-drive reuse, or the standard ADI) are computed once.
@@ -52,9 +61,15 @@ def channels_adi(projections: Sequence[Projection], params: AdiParams | None = N
     return img, valid
 
 
-def temporal_adi(scans: Sequence[np.ndarray], transforms: Sequence[np.ndarray | None], P_velo_to_img: np.ndarray,
-                 height: int, width: int, params: AdiParams | None = None, dtype=np.float32
-                 ) -> tuple[np.ndarray, np.ndarray, list[Projection]]:
+def temporal_adi(
+    scans: Sequence[np.ndarray],
+    transforms: Sequence[np.ndarray | None],
+    P_velo_to_img: np.ndarray,
+    height: int,
+    width: int,
+    params: AdiParams | None = None,
+    dtype=np.float32,
+) -> tuple[np.ndarray, np.ndarray, list[Projection]]:
     """3-channel ADI of scans [t, t-1, t-2] with their transforms into frame t; also returns the projections."""
     params = params or AdiParams()
     projections = project_channels(scans, transforms, P_velo_to_img, height, width, params)
@@ -62,8 +77,9 @@ def temporal_adi(scans: Sequence[np.ndarray], transforms: Sequence[np.ndarray | 
     return img, valid, projections
 
 
-def standard_adi(scan: np.ndarray, P_velo_to_img: np.ndarray, height: int, width: int,
-                 params: AdiParams | None = None) -> tuple[np.ndarray, np.ndarray, list[Projection]]:
+def standard_adi(
+    scan: np.ndarray, P_velo_to_img: np.ndarray, height: int, width: int, params: AdiParams | None = None
+) -> tuple[np.ndarray, np.ndarray, list[Projection]]:
     """The single-scan ADI (the paper's '*' rows) in all three channels."""
     params = params or AdiParams()
     proj = project_to_image(scan, P_velo_to_img, height, width, min_depth=params.min_depth)

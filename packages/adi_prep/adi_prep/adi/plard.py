@@ -43,7 +43,7 @@ class PlardParams:
 def idw_fill(height_img: np.ndarray, occupied: np.ndarray, fill_window: int) -> tuple[np.ndarray, np.ndarray]:
     """Fill empty pixels by 1/d-weighted means of the occupied pixels of a window; returns (filled, mask)."""
     r = fill_window // 2
-    yy, xx = np.mgrid[-r:r + 1, -r:r + 1].astype(np.float64)
+    yy, xx = np.mgrid[-r : r + 1, -r : r + 1].astype(np.float64)
     dist = np.hypot(yy, xx)
     kernel = np.zeros_like(dist)
     kernel[dist > 0] = 1.0 / dist[dist > 0]
@@ -68,15 +68,16 @@ def plard_window_adi(h: np.ndarray, mask: np.ndarray, window: int) -> np.ndarray
             if dy == 0 and dx == 0:
                 continue
             w = np.float32(np.sqrt((1.0 / dx**2 if dx else 0.0) + (1.0 / dy**2 if dy else 0.0)))
-            nh = hp[r + dy:r + dy + H, r + dx:r + dx + W]
-            nm = mp[r + dy:r + dy + H, r + dx:r + dx + W] & mask
+            nh = hp[r + dy : r + dy + H, r + dx : r + dx + W]
+            nm = mp[r + dy : r + dy + H, r + dx : r + dx + W] & mask
             total += np.where(nm, np.abs(nh - h) * w, np.float32(0.0))
             count += nm
     return np.where(mask, total / np.maximum(count, 1.0), 0.0).astype(np.float32)
 
 
-def plard_adi(scan: np.ndarray, P_velo_to_img: np.ndarray, height: int, width: int,
-              params: PlardParams | None = None) -> tuple[np.ndarray, np.ndarray]:
+def plard_adi(
+    scan: np.ndarray, P_velo_to_img: np.ndarray, height: int, width: int, params: PlardParams | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """PLARD's ADI of one scan: (H, W) float32 in [0, 1] (8-bit quantised) and the filled-pixel mask."""
     params = params or PlardParams()
     pts = np.asarray(scan)[:, :3]
@@ -88,7 +89,6 @@ def plard_adi(scan: np.ndarray, P_velo_to_img: np.ndarray, height: int, width: i
     positive = v[v > 0]
     vmin = float(positive.min()) if positive.size else 0.0
     v = np.sqrt(np.maximum(v - vmin, 0.0) * params.gain).astype(np.float32)
-    v = cv2.GaussianBlur(v, (0, 0), sigmaX=params.blur_sigma, sigmaY=params.blur_sigma,
-                         borderType=cv2.BORDER_REPLICATE)
+    v = cv2.GaussianBlur(v, (0, 0), sigmaX=params.blur_sigma, sigmaY=params.blur_sigma, borderType=cv2.BORDER_REPLICATE)
     v8 = np.round(np.clip(v, 0.0, 1.0) * 255.0)
     return (v8 / 255.0).astype(np.float32), mask

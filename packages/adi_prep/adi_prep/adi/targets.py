@@ -138,8 +138,9 @@ def point_normals(proj: Projection, params: NormalParams | None = None) -> tuple
     return out, valid
 
 
-def point_normals_reference(proj: Projection, params: NormalParams | None = None,
-                            points: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def point_normals_reference(
+    proj: Projection, params: NormalParams | None = None, points: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Slow, obviously-correct normals with plain loops over pixels and window offsets (the tests' oracle).
 
     For each point (or only the indices ``points``): gather the window's occupied pixels whose point passes the
@@ -156,7 +157,7 @@ def point_normals_reference(proj: Projection, params: NormalParams | None = None
     ry, rx = params.window_h // 2, params.window_w // 2
     out = np.zeros((K, 3), dtype=np.float32)
     valid = np.zeros(K, dtype=bool)
-    for k in (range(K) if points is None else points):
+    for k in range(K) if points is None else points:
         y, x = int(proj.v[k]), int(proj.u[k])
         c = pts[k]
         r_c = float(np.sqrt(c @ c))
@@ -168,7 +169,8 @@ def point_normals_reference(proj: Projection, params: NormalParams | None = None
                     continue
                 qn = pts[n]
                 if np.sqrt((qn - c) @ (qn - c)) <= params.max_3d_dist_m + params.max_3d_dist_rel * 0.5 * (
-                        r_c + np.sqrt(qn @ qn)):
+                    r_c + np.sqrt(qn @ qn)
+                ):
                     members.append(qn)
         if len(members) < params.min_points:
             continue
@@ -181,8 +183,9 @@ def point_normals_reference(proj: Projection, params: NormalParams | None = None
     return out, valid
 
 
-def normals_image(proj: Projection, T_cam_velo: np.ndarray, params: NormalParams | None = None,
-                  dtype=np.float32) -> tuple[np.ndarray, np.ndarray]:
+def normals_image(
+    proj: Projection, T_cam_velo: np.ndarray, params: NormalParams | None = None, dtype=np.float32
+) -> tuple[np.ndarray, np.ndarray]:
     """(H, W, 3) unit normals (``dtype``) in the camera frame, facing the camera, 0 = invalid; and the mask.
 
     ``T_cam_velo`` = R_rect_00 (4x4) · T_velo->cam (4x4): the rectified camera frame (x right, y down, z fwd).

@@ -101,13 +101,18 @@ class CityPrepConfig:
 
     def to_dict(self) -> dict:
         """The ``params`` JSON of the cache."""
-        out = {"dataset": "cityscapes", "resolution": self.resolution, "max_depth_m": self.max_depth_m,
-               "adi_focal_ref_px": self.focal_ref_px, "lidar_modality": LIDAR_MODALITY,
-               "second_input": "standard ADI (paper formula) of the back-projected stereo depth in all three "
-                               "channels; altitude = z of the level camera frame; scale x focal_ref_px / fx",
-               "depth": "baseline * fx / ((p - 1) / 256), p > 1; half resolution: nearest valid depth per 2x2",
-               "label": "gtFine id 7 -> 1, ids 0..3 -> 255, else 0; half resolution: 2x2 majority, tie -> 255",
-               "normals_method": "PCA of 3-D window neighbours of the dense points, camera frame, facing the camera"}
+        out = {
+            "dataset": "cityscapes",
+            "resolution": self.resolution,
+            "max_depth_m": self.max_depth_m,
+            "adi_focal_ref_px": self.focal_ref_px,
+            "lidar_modality": LIDAR_MODALITY,
+            "second_input": "standard ADI (paper formula) of the back-projected stereo depth in all three "
+            "channels; altitude = z of the level camera frame; scale x focal_ref_px / fx",
+            "depth": "baseline * fx / ((p - 1) / 256), p > 1; half resolution: nearest valid depth per 2x2",
+            "label": "gtFine id 7 -> 1, ids 0..3 -> 255, else 0; half resolution: 2x2 majority, tie -> 255",
+            "normals_method": "PCA of 3-D window neighbours of the dense points, camera frame, facing the camera",
+        }
         out.update({f"adi_{k}": v for k, v in asdict(self.adi).items()})
         out.update({f"normals_{k}": v for k, v in asdict(self.normals).items()})
         return out
@@ -168,9 +173,15 @@ def dense_projection(points: np.ndarray, valid: np.ndarray, depth: np.ndarray) -
     """The valid pixels as a :class:`Projection` (one point per pixel, pixel order): for the sparse oracles."""
     H, W = valid.shape
     v, u = np.nonzero(valid)
-    return Projection(u=u.astype(np.int32), v=v.astype(np.int32), xyz=points[v, u].astype(np.float32),
-                      depth=depth[v, u].astype(np.float32), index=np.arange(v.shape[0], dtype=np.int64),
-                      height=H, width=W)
+    return Projection(
+        u=u.astype(np.int32),
+        v=v.astype(np.int32),
+        xyz=points[v, u].astype(np.float32),
+        depth=depth[v, u].astype(np.float32),
+        index=np.arange(v.shape[0], dtype=np.int64),
+        height=H,
+        width=W,
+    )
 
 
 def _pair_slices(dy: int, dx: int, H: int, W: int) -> tuple[tuple[slice, slice], tuple[slice, slice]]:
@@ -183,8 +194,9 @@ def _pair_slices(dy: int, dx: int, H: int, W: int) -> tuple[tuple[slice, slice],
     return (rows_p, cols_p), (rows_q, cols_q)
 
 
-def _dense_pairs(points: np.ndarray, valid: np.ndarray, window_h: int, window_w: int, max_3d_dist_m: float,
-                 max_3d_dist_rel: float):
+def _dense_pairs(
+    points: np.ndarray, valid: np.ndarray, window_h: int, window_w: int, max_3d_dist_m: float, max_3d_dist_rel: float
+):
     """Yield (dy, dx, p-slices, q-slices, ok, diffs) per half-window offset: the correlated pairs of the 3-D test.
 
     The test is the one of adi_prep.adi.formula.window_pairs, |X_p − X_q| <= a + b (r_p + r_q)/2, in float32 in
@@ -216,8 +228,9 @@ def dense_adi_values(points: np.ndarray, valid: np.ndarray, params: AdiParams | 
     sums = np.zeros((H, W), dtype=np.float64)
     cnt = np.zeros((H, W), dtype=np.int32)
     z = np.ascontiguousarray(points[..., 2])
-    for dy, dx, sp, sq, ok, _ in _dense_pairs(points, valid, params.window_h, params.window_w,
-                                              params.max_3d_dist_m, params.max_3d_dist_rel):
+    for dy, dx, sp, sq, ok, _ in _dense_pairs(
+        points, valid, params.window_h, params.window_w, params.max_3d_dist_m, params.max_3d_dist_rel
+    ):
         inv = np.float32(1.0 / np.sqrt(dy * dy + dx * dx))
         val = np.where(ok, np.abs(z[sp] - z[sq]) * inv, np.float32(0.0))
         sums[sp] += val
@@ -230,19 +243,30 @@ def dense_adi_values(points: np.ndarray, valid: np.ndarray, params: AdiParams | 
     return out
 
 
-def dense_adi(points: np.ndarray, valid: np.ndarray, fx: float, params: AdiParams | None = None,
-              focal_ref_px: float = KITTI_FOCAL_PX) -> np.ndarray:
+def dense_adi(
+    points: np.ndarray,
+    valid: np.ndarray,
+    fx: float,
+    params: AdiParams | None = None,
+    focal_ref_px: float = KITTI_FOCAL_PX,
+) -> np.ndarray:
     """Scaled ADI (H, W) float32 in [0, 1]: V / (scale_m_per_px · focal_ref_px / fx), clipped (module doc, step 4)."""
     params = params or AdiParams()
-    scaled = AdiParams(window_h=params.window_h, window_w=params.window_w, max_3d_dist_m=params.max_3d_dist_m,
-                       max_3d_dist_rel=params.max_3d_dist_rel,
-                       scale_m_per_px=params.scale_m_per_px * focal_ref_px / float(fx), min_depth=params.min_depth)
+    scaled = AdiParams(
+        window_h=params.window_h,
+        window_w=params.window_w,
+        max_3d_dist_m=params.max_3d_dist_m,
+        max_3d_dist_rel=params.max_3d_dist_rel,
+        scale_m_per_px=params.scale_m_per_px * focal_ref_px / float(fx),
+        min_depth=params.min_depth,
+    )
     img = scale_adi(dense_adi_values(points, valid, params), scaled)
     return np.where(valid, img, np.float32(0.0))
 
 
-def dense_normals(points: np.ndarray, valid: np.ndarray, R_optical_level: np.ndarray,
-                  params: NormalParams | None = None) -> tuple[np.ndarray, np.ndarray]:
+def dense_normals(
+    points: np.ndarray, valid: np.ndarray, R_optical_level: np.ndarray, params: NormalParams | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """PCA normals (H, W, 3) float32 in the optical frame, facing the camera, and their mask (module doc, step 5).
 
     The computation of adi_prep.adi.targets.point_normals over dense images: window neighbours that pass the
@@ -256,8 +280,9 @@ def dense_normals(points: np.ndarray, valid: np.ndarray, R_optical_level: np.nda
     s1 = [np.zeros((H, W), np.float32) for _ in range(3)]
     pairs = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
     s2 = {ij: np.zeros((H, W), np.float32) for ij in pairs}
-    for _, _, sp, sq, ok, d in _dense_pairs(points, valid, params.window_h, params.window_w,
-                                            params.max_3d_dist_m, params.max_3d_dist_rel):
+    for _, _, sp, sq, ok, d in _dense_pairs(
+        points, valid, params.window_h, params.window_w, params.max_3d_dist_m, params.max_3d_dist_rel
+    ):
         okf = ok.astype(np.float32)
         cnt[sp] += okf
         cnt[sq] += okf
@@ -328,10 +353,21 @@ def compute_city_frame(frame: CityscapesFrame, config: CityPrepConfig) -> FrameR
     P2 = np.hstack([camera.K, np.zeros((3, 1))])
     T_sl = np.eye(4)
     T_sl[:3, :3] = R_sl
-    return FrameRecord(rgb=rgb, adi=adi.astype(np.float16), adi_valid=adi_valid, depth=depth.astype(np.float16),
-                       normals=normals.astype(np.float16), normals_valid=normals_valid, label=label,
-                       P2=P2, R0_rect=np.eye(4), Tr_velo_to_cam=T_sl, Tr_cam_to_road=road_plane_transform(camera),
-                       timings=timings, problems=[])
+    return FrameRecord(
+        rgb=rgb,
+        adi=adi.astype(np.float16),
+        adi_valid=adi_valid,
+        depth=depth.astype(np.float16),
+        normals=normals.astype(np.float16),
+        normals_valid=normals_valid,
+        label=label,
+        P2=P2,
+        R0_rect=np.eye(4),
+        Tr_velo_to_cam=T_sl,
+        Tr_cam_to_road=road_plane_transform(camera),
+        timings=timings,
+        problems=[],
+    )
 
 
 # ---- the run ----------------------------------------------------------------------------------------------------
@@ -359,9 +395,18 @@ def _png_size(path: Path) -> tuple[int, int]:
     return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
 
 
-def run_cityscapes(root: str | Path, split: str, out: str | Path, config: CityPrepConfig | None = None,
-                   shard: str | None = None, workers: int = 1, skip_bad: bool = False, overwrite: bool = False,
-                   progress: Callable[[int], object] | None = None, compression: str = "lzf") -> RunSummary:
+def run_cityscapes(
+    root: str | Path,
+    split: str,
+    out: str | Path,
+    config: CityPrepConfig | None = None,
+    shard: str | None = None,
+    workers: int = 1,
+    skip_bad: bool = False,
+    overwrite: bool = False,
+    progress: Callable[[int], object] | None = None,
+    compression: str = "lzf",
+) -> RunSummary:
     """`adi-prep cityscapes`: one split -> one cache (resumable; the first bad frame stops unless ``skip_bad``)."""
     config = config or CityPrepConfig()
     if split not in CITY_SPLITS:
@@ -383,9 +428,18 @@ def run_cityscapes(root: str | Path, split: str, out: str | Path, config: CityPr
     root_abs = str(Path(root).resolve())
     params = config.to_dict() | {"root": root_abs, "split": split, "shard": f"{si}/{sn}", "compression": compression}
     source = str(Path(root_abs) / "leftImg8bit" / split)
-    writer = CacheWriter(out, [f.name for f in frames], [source] * len(frames), [f.city for f in frames], H, W,
-                         params, {"cityscapes_root": root_abs, "split": split}, overwrite=overwrite,
-                         compression=compression)
+    writer = CacheWriter(
+        out,
+        [f.name for f in frames],
+        [source] * len(frames),
+        [f.city for f in frames],
+        H,
+        W,
+        params,
+        {"cityscapes_root": root_abs, "split": split},
+        overwrite=overwrite,
+        compression=compression,
+    )
     summary = RunSummary(out=Path(out), total=len(frames), resumed=writer.resumed, up_to_date=writer.up_to_date)
     if writer.up_to_date:
         return summary
@@ -411,8 +465,7 @@ def run_cityscapes(root: str | Path, split: str, out: str | Path, config: CityPr
                         if bar is not None:
                             bar.update(1)
                 else:
-                    with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init,
-                                             initargs=(config,)) as pool:
+                    with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init, initargs=(config,)) as pool:
                         queue = list(reversed(todo))
                         running: set = set()
                         while queue or running:

@@ -31,8 +31,9 @@ def stretch_top(values: np.ndarray, valid: np.ndarray, percentile: float = 99.0)
     return max(top, 1e-6)
 
 
-def adi_false_colour(adi: np.ndarray, valid: np.ndarray | None = None, percentile: float = 99.0,
-                     point_size: int = POINT_SIZE) -> np.ndarray:
+def adi_false_colour(
+    adi: np.ndarray, valid: np.ndarray | None = None, percentile: float = 99.0, point_size: int = POINT_SIZE
+) -> np.ndarray:
     """(H, W, 3) ADI -> uint8 RGB (channel t red, t-1 green, t-2 blue: static structure is grey/white, moving
     objects and pose errors colour fringes), points drawn point_size wide, stretched so that the ``percentile``
     of the valid pixels is white."""
@@ -50,8 +51,16 @@ def legend_strip(width: int, lines: list[str], height_per_line: int = 22) -> np.
     """A black strip (uint8 RGB) with white text lines, to put under a picture."""
     strip = np.zeros((height_per_line * len(lines) + 6, width, 3), np.uint8)
     for k, text in enumerate(lines):
-        cv2.putText(strip, text, (6, height_per_line * (k + 1) - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.55,
-                    (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.putText(
+            strip,
+            text,
+            (6, height_per_line * (k + 1) - 4),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.55,
+            (255, 255, 255),
+            1,
+            cv2.LINE_AA,
+        )
     return strip
 
 
@@ -69,10 +78,10 @@ def adi_with_legend(adi: np.ndarray, valid: np.ndarray, percentile: float = 99.0
     a = np.clip(np.asarray(adi, dtype=np.float32), 0.0, 1.0)
     top = stretch_top(a, valid, percentile)
     img = adi_false_colour(a, valid, percentile)
-    lines = [f"ADI: R = scan t, G = t-1, B = t-2 (in frame t); points drawn {POINT_SIZE}x{POINT_SIZE} px; "
-             "black = no point",
-             f"linear stretch: 0 -> black, {top:.3f} (the {percentile:g}th percentile of {int(valid.sum())} values)"
-             " -> full"]
+    lines = [
+        f"ADI: R = scan t, G = t-1, B = t-2 (in frame t); points drawn {POINT_SIZE}x{POINT_SIZE} px; black = no point",
+        f"linear stretch: 0 -> black, {top:.3f} (the {percentile:g}th percentile of {int(valid.sum())} values) -> full",
+    ]
     return np.vstack([img, legend_strip(img.shape[1], lines)])
 
 
@@ -83,8 +92,16 @@ def adi_channel_panels(adi: np.ndarray, valid: np.ndarray, percentile: float = 9
     rows = []
     for c, name in enumerate(("t", "t-1 in frame t", "t-2 in frame t")):
         img = channel_colour(a[..., c], valid[..., c], top)
-        rows += [legend_strip(img.shape[1], [f"ADI channel {c}: scan {name}; turbo colormap 0 (blue) .. {top:.3f} "
-                                             f"(red, {percentile:g}th percentile); black = no point"]), img]
+        rows += [
+            legend_strip(
+                img.shape[1],
+                [
+                    f"ADI channel {c}: scan {name}; turbo colormap 0 (blue) .. {top:.3f} "
+                    f"(red, {percentile:g}th percentile); black = no point"
+                ],
+            ),
+            img,
+        ]
     return np.vstack(rows)
 
 
@@ -110,10 +127,13 @@ def export_pngs(cache: str | Path, i: int, out_dir: str | Path, max_depth: float
     fr = read_frame(cache, i)
     out_dir = Path(out_dir)
     name = fr["frame_id"] or f"{i:06d}"
-    images = {"rgb": fr["rgb"], "adi": adi_with_legend(fr["adi"], fr["adi_valid"]),
-              "adi_channels": adi_channel_panels(fr["adi"], fr["adi_valid"]),
-              "depth": depth_colour(fr["depth"], max_depth),
-              "normals": normals_colour(fr["normals"], fr["normals_valid"])}
+    images = {
+        "rgb": fr["rgb"],
+        "adi": adi_with_legend(fr["adi"], fr["adi_valid"]),
+        "adi_channels": adi_channel_panels(fr["adi"], fr["adi_valid"]),
+        "depth": depth_colour(fr["depth"], max_depth),
+        "normals": normals_colour(fr["normals"], fr["normals_valid"]),
+    }
     paths = []
     for kind, rgb in images.items():
         path = out_dir / f"{name}_{kind}.png"

@@ -18,18 +18,20 @@ def describe_cache(path: str | Path) -> str:
             return f"{path}: HDF5 file, but not an adi-prep cache (no 'rgb'/'written' datasets)"
         n = int(f["written"].shape[0])
         written = f["written"][()]
-        lines = [f"cache {path}",
-                 f"  frames: {n} ({int(written.sum())} written), complete: {bool(f.attrs.get('complete', False))}"
-                 + ("  [partial: rerun the same command to resume]" if path.name.endswith(".partial") else ""),
-                 f"  tool: {_s(f.attrs.get('tool_version', '?'))}, lidar modality: "
-                 f"{_s(f.attrs.get('lidar_modality', '?'))}",
-                 f"  array size: {f['rgb'].shape[1]} x {f['rgb'].shape[2]} (H x W)"]
+        lines = [
+            f"cache {path}",
+            f"  frames: {n} ({int(written.sum())} written), complete: {bool(f.attrs.get('complete', False))}"
+            + ("  [partial: rerun the same command to resume]" if path.name.endswith(".partial") else ""),
+            f"  tool: {_s(f.attrs.get('tool_version', '?'))}, lidar modality: {_s(f.attrs.get('lidar_modality', '?'))}",
+            f"  array size: {f['rgb'].shape[1]} x {f['rgb'].shape[2]} (H x W)",
+        ]
         if "image_size" in f and n:
             sizes = {tuple(int(x) for x in s) for s in f["image_size"][()]}
             if len(sizes) > 1:
                 lines.append(f"  native image sizes: {sorted(sizes)}")
-        lines.append("  datasets: " + ", ".join(f"{k} {f[k].dtype} {f[k].shape}" for k in f
-                                                if not hasattr(f[k], 'keys')))
+        lines.append(
+            "  datasets: " + ", ".join(f"{k} {f[k].dtype} {f[k].shape}" for k in f if not hasattr(f[k], "keys"))
+        )
         params = json.loads(_s(f.attrs.get("params", "{}")))
         lines.append("  params:")
         for key in sorted(params):
@@ -46,15 +48,21 @@ def describe_cache(path: str | Path) -> str:
         done = np.flatnonzero(written)
         if done.size:
             st = frame_statistics(f, int(done[0]))
-            lines.append(f"  frame {ids[int(done[0])]}: ADI coverage "
-                         + "/".join(f"{c:.1%}" for c in st["adi_coverage"])
-                         + f", depth {st['depth_coverage']:.1%}, normals {st['normals_coverage']:.1%}, "
-                         f"road {st['road_fraction']:.1%}, evaluated {st['evaluated_fraction']:.1%}")
+            lines.append(
+                f"  frame {ids[int(done[0])]}: ADI coverage "
+                + "/".join(f"{c:.1%}" for c in st["adi_coverage"])
+                + f", depth {st['depth_coverage']:.1%}, normals {st['normals_coverage']:.1%}, "
+                f"road {st['road_fraction']:.1%}, evaluated {st['evaluated_fraction']:.1%}"
+            )
         left_out = json.loads(_s(f.attrs.get("left_out", "[]")))
         if left_out:
-            lines.append(f"  left out by --skip-bad ({len(left_out)}): " + ", ".join(left_out[:20])
-                         + (" ..." if len(left_out) > 20 else "") + " (the reasons are under problems; rerun the "
-                         "same command after fixing the inputs to retry them)")
+            lines.append(
+                f"  left out by --skip-bad ({len(left_out)}): "
+                + ", ".join(left_out[:20])
+                + (" ..." if len(left_out) > 20 else "")
+                + " (the reasons are under problems; rerun the "
+                "same command after fixing the inputs to retry them)"
+            )
         problems = json.loads(_s(f.attrs.get("problems", "[]")))
         if problems:
             lines.append(f"  problems ({len(problems)}):")
@@ -72,8 +80,13 @@ def verify_cache(path: str | Path, progress=None) -> tuple[int, list[tuple[str, 
     with _open(path) as f:
         n = int(f["written"].shape[0]) if "written" in f else 0
         names = []
-        f.visititems(lambda name, obj: names.append(name) if hasattr(obj, "chunks") and obj.chunks and
-                     obj.shape and obj.shape[0] == n else None)
+        f.visititems(
+            lambda name, obj: (
+                names.append(name)
+                if hasattr(obj, "chunks") and obj.chunks and obj.shape and obj.shape[0] == n
+                else None
+            )
+        )
         for i in range(n):
             for name in names:
                 try:

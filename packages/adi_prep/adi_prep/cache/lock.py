@@ -45,8 +45,9 @@ class OutputLock:
         except BlockingIOError:
             owner = _describe(_read(fd))
             os.close(fd)
-            raise OutputLocked(f"{self.out}: another run is writing it ({owner}; lock {self.path}); wait for it "
-                               "to finish or stop it") from None
+            raise OutputLocked(
+                f"{self.out}: another run is writing it ({owner}; lock {self.path}); wait for it to finish or stop it"
+            ) from None
         previous = _read(fd)
         if previous:
             self.took_over = _describe(previous)

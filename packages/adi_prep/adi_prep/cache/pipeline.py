@@ -88,16 +88,21 @@ class PrepConfig:
         if self.pose_source not in POSE_SOURCES:
             raise ValueError(f"pose source must be one of {POSE_SOURCES}, got {self.pose_source!r}")
         if self.timestamp_fallback not in TIMESTAMP_FALLBACKS:
-            raise ValueError(f"timestamp fallback must be one of {TIMESTAMP_FALLBACKS}, "
-                             f"got {self.timestamp_fallback!r}")
+            raise ValueError(
+                f"timestamp fallback must be one of {TIMESTAMP_FALLBACKS}, got {self.timestamp_fallback!r}"
+            )
 
     def to_dict(self) -> dict:
         """Flat-ish dict: adi_mode, pose_source, adi_window_h, ... (the ``params`` JSON)."""
-        out = {"adi_mode": self.adi_mode, "pose_source": self.pose_source,
-               "adi_scale_range": [0.0, 1.0], "adi_channels": ["t", "t-1 in frame t", "t-2 in frame t"],
-               "start_of_drive_rule": "channel k reuses the nearest existing scan after t-k (t itself at t=0)",
-               "depth": "camera z of the aggregated t, t-1, t-2 points, nearest per pixel",
-               "normals_method": "PCA of 3-D window neighbours, camera frame, facing the camera"}
+        out = {
+            "adi_mode": self.adi_mode,
+            "pose_source": self.pose_source,
+            "adi_scale_range": [0.0, 1.0],
+            "adi_channels": ["t", "t-1 in frame t", "t-2 in frame t"],
+            "start_of_drive_rule": "channel k reuses the nearest existing scan after t-k (t itself at t=0)",
+            "depth": "camera z of the aggregated t, t-1, t-2 points, nearest per pixel",
+            "normals_method": "PCA of 3-D window neighbours, camera frame, facing the camera",
+        }
         out.update({f"adi_{k}": v for k, v in asdict(self.adi).items()})
         out.update({f"normals_{k}": v for k, v in asdict(self.normals).items()})
         if self.adi_mode == "plard":
@@ -108,15 +113,20 @@ class PrepConfig:
 def prep_config_from_params(params: dict) -> PrepConfig:
     """The PrepConfig that wrote a cache, from its params (or a model's preprocessing record): adi_mode,
     pose_source, adi_* and plard_* keys; the targets' parameters (normals_*) keep their defaults when absent."""
+
     def sub(prefix: str, cls):
         names = {f.name for f in fields(cls)}
-        vals = {k[len(prefix):]: v for k, v in params.items() if k.startswith(prefix) and k[len(prefix):] in names}
+        vals = {k[len(prefix) :]: v for k, v in params.items() if k.startswith(prefix) and k[len(prefix) :] in names}
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in vals.items()})
 
     try:
-        return PrepConfig(adi_mode=params.get("adi_mode", "temporal"), pose_source=params.get("pose_source",
-                          "smoother"), adi=sub("adi_", AdiParams), normals=sub("normals_", NormalParams),
-                          plard=sub("plard_", PlardParams))
+        return PrepConfig(
+            adi_mode=params.get("adi_mode", "temporal"),
+            pose_source=params.get("pose_source", "smoother"),
+            adi=sub("adi_", AdiParams),
+            normals=sub("normals_", NormalParams),
+            plard=sub("plard_", PlardParams),
+        )
     except TypeError as exc:
         raise ValueError(f"preprocessing parameters do not fit this version: {exc}") from None
 
@@ -162,9 +172,11 @@ class RunSummary:
     def text(self) -> str:
         """The closing summary printed by the commands."""
         per = self.seconds / self.written if self.written else 0.0
-        lines = [f"{self.out}: {self.written} frames written this run, {self.resumed} resumed, "
-                 f"{len(self.skipped)} left out, {self.total} in the cache"
-                 + (" (already complete: nothing to do)" if self.up_to_date else "")]
+        lines = [
+            f"{self.out}: {self.written} frames written this run, {self.resumed} resumed, "
+            f"{len(self.skipped)} left out, {self.total} in the cache"
+            + (" (already complete: nothing to do)" if self.up_to_date else "")
+        ]
         lines += self.notes
         if self.written:
             stages = ", ".join(f"{k} {v / self.written * 1e3:.1f} ms" for k, v in self.stage_seconds.items())
@@ -192,8 +204,9 @@ def _read_scan(path: Path) -> np.ndarray:
     return pts
 
 
-def _read_channel(candidates: list[tuple[Path, np.ndarray]], skip_bad: bool, notes: list[str],
-                  cache: dict) -> tuple[np.ndarray, np.ndarray, Path] | None:
+def _read_channel(
+    candidates: list[tuple[Path, np.ndarray]], skip_bad: bool, notes: list[str], cache: dict
+) -> tuple[np.ndarray, np.ndarray, Path] | None:
     """The first readable candidate scan of a channel (only the first one unless skip_bad)."""
     for j, (path, T) in enumerate(candidates):
         key = str(path)
@@ -210,8 +223,9 @@ def _read_channel(candidates: list[tuple[Path, np.ndarray]], skip_bad: bool, not
     return None
 
 
-def compute_frame(job: FrameJob, config: PrepConfig, skip_bad: bool = False,
-                  scan_cache: dict | None = None) -> FrameRecord:
+def compute_frame(
+    job: FrameJob, config: PrepConfig, skip_bad: bool = False, scan_cache: dict | None = None
+) -> FrameRecord:
     """Read a frame's image, scans and ground truth; compute the ADI channels and the targets.
 
     ``scan_cache`` (path -> points), when given, keeps the scans read for the next frames (a sequential run
@@ -244,9 +258,10 @@ def compute_frame(job: FrameJob, config: PrepConfig, skip_bad: bool = False,
             got = _read_channel(cands, skip_bad if scans else False, notes, cache)
             scans.append(got)
     elif not job.allow_missing_scans:
-        raise KittiFormatError(job.image_path.parent.parent / "velodyne" / f"{job.frame_id}.bin",
-                               "velodyne scan not found (pass --allow-missing-scans to write the frame with empty "
-                               "LiDAR channels)")
+        raise KittiFormatError(
+            job.image_path.parent.parent / "velodyne" / f"{job.frame_id}.bin",
+            "velodyne scan not found (pass --allow-missing-scans to write the frame with empty LiDAR channels)",
+        )
     else:
         notes.append(f"{job.frame_id}: no velodyne scan; LiDAR channels left empty")
     if scan_cache is not None:
@@ -261,11 +276,24 @@ def compute_frame(job: FrameJob, config: PrepConfig, skip_bad: bool = False,
     prm = config.adi
     if not scans:
         zeros3 = np.zeros((H, W, 3), dtype=np.float32)
-        return FrameRecord(rgb=rgb, adi=zeros3, adi_valid=np.zeros((H, W, 3), bool), depth=np.zeros((H, W)),
-                           normals=zeros3, normals_valid=np.zeros((H, W), bool), label=label,
-                           timestamp_ns=job.timestamp_ns, pose=job.pose, P2=job.P2, R0_rect=job.R0_rect,
-                           Tr_velo_to_cam=job.Tr_velo_to_cam, Tr_cam_to_road=job.Tr_cam_to_road,
-                           timings=timings, problems=notes, timings_cpu=cpu)
+        return FrameRecord(
+            rgb=rgb,
+            adi=zeros3,
+            adi_valid=np.zeros((H, W, 3), bool),
+            depth=np.zeros((H, W)),
+            normals=zeros3,
+            normals_valid=np.zeros((H, W), bool),
+            label=label,
+            timestamp_ns=job.timestamp_ns,
+            pose=job.pose,
+            P2=job.P2,
+            R0_rect=job.R0_rect,
+            Tr_velo_to_cam=job.Tr_velo_to_cam,
+            Tr_cam_to_road=job.Tr_cam_to_road,
+            timings=timings,
+            problems=notes,
+            timings_cpu=cpu,
+        )
     t1, c1 = time.perf_counter(), time.process_time()
     by_path: dict[str, object] = {}
     projections = []
@@ -294,12 +322,24 @@ def compute_frame(job: FrameJob, config: PrepConfig, skip_bad: bool = False,
     normals, normals_valid = normals_image(merged, T_cam_velo, config.normals, dtype=np.float16)
     timings["targets"] = time.perf_counter() - t3
     cpu["targets"] = time.process_time() - c3
-    return FrameRecord(rgb=rgb, adi=adi.astype(np.float16, copy=False), adi_valid=adi_valid,
-                       depth=depth, normals=normals, normals_valid=normals_valid,
-                       label=label,
-                       timestamp_ns=job.timestamp_ns, pose=job.pose, P2=job.P2, R0_rect=job.R0_rect,
-                       Tr_velo_to_cam=job.Tr_velo_to_cam, Tr_cam_to_road=job.Tr_cam_to_road, timings=timings,
-                       problems=notes, timings_cpu=cpu)
+    return FrameRecord(
+        rgb=rgb,
+        adi=adi.astype(np.float16, copy=False),
+        adi_valid=adi_valid,
+        depth=depth,
+        normals=normals,
+        normals_valid=normals_valid,
+        label=label,
+        timestamp_ns=job.timestamp_ns,
+        pose=job.pose,
+        P2=job.P2,
+        R0_rect=job.R0_rect,
+        Tr_velo_to_cam=job.Tr_velo_to_cam,
+        Tr_cam_to_road=job.Tr_cam_to_road,
+        timings=timings,
+        problems=notes,
+        timings_cpu=cpu,
+    )
 
 
 # ---- the write loop ---------------------------------------------------------------------------------------------
@@ -311,8 +351,9 @@ def _worker_run(job: FrameJob, config: PrepConfig, skip_bad: bool) -> tuple:
         return job.slot, None, exc
 
 
-def frame_handler(writer: CacheWriter, summary: RunSummary, skip_bad: bool,
-                  name_of: Callable[[int], str]) -> Callable[[int, FrameRecord | None, Exception | None], None]:
+def frame_handler(
+    writer: CacheWriter, summary: RunSummary, skip_bad: bool, name_of: Callable[[int], str]
+) -> Callable[[int, FrameRecord | None, Exception | None], None]:
     """``handle(slot, record, error)``: write a computed frame and account for it, or report/raise its error."""
 
     def handle(slot: int, rec: FrameRecord | None, err: Exception | None) -> None:
@@ -333,9 +374,15 @@ def frame_handler(writer: CacheWriter, summary: RunSummary, skip_bad: bool,
     return handle
 
 
-def run_jobs(jobs: list[FrameJob], writer: CacheWriter, config: PrepConfig, skip_bad: bool = False,
-             workers: int = 1, progress: Callable[[int], object] | None = None,
-             summary: RunSummary | None = None) -> RunSummary:
+def run_jobs(
+    jobs: list[FrameJob],
+    writer: CacheWriter,
+    config: PrepConfig,
+    skip_bad: bool = False,
+    workers: int = 1,
+    progress: Callable[[int], object] | None = None,
+    summary: RunSummary | None = None,
+) -> RunSummary:
     """Compute the pending jobs (in order, or in a process pool) and write each frame as it arrives.
 
     An unreadable frame raises (the partial cache keeps every frame written so far) unless ``skip_bad``.
@@ -413,33 +460,51 @@ def parse_shard(spec: str | None) -> tuple[int, int]:
     return i, n
 
 
-def drive_poses(drive: RawDrive, source: str, timestamp_fallback: str = "none"
-                ) -> tuple[np.ndarray, list[str]]:
+def drive_poses(drive: RawDrive, source: str, timestamp_fallback: str = "none") -> tuple[np.ndarray, list[str]]:
     """T_world<-imu (N, 4, 4) of every scan from ``source``, and the problems met on the way."""
     if source == "groundtruth":
         gt = drive.groundtruth
         if gt is None:
-            raise PipelineError(drive.path / "groundtruth" / "poses_imu.txt",
-                                "no ground-truth poses (pose source 'groundtruth' is for synthetic drives)")
+            raise PipelineError(
+                drive.path / "groundtruth" / "poses_imu.txt",
+                "no ground-truth poses (pose source 'groundtruth' is for synthetic drives)",
+            )
         return gt.poses_imu, []
     from adi_prep.navigation.poses import drive_inputs, estimate_scan_poses
 
     inp = drive_inputs(drive, timestamp_fallback=timestamp_fallback)
-    res = estimate_scan_poses(inp.t_oxts, inp.records, inp.t_scans, source=source,
-                              scan_records=inp.scan_records if source == "oxts" else None,
-                              source_name=inp.source_name, t0_ns=inp.t0_ns)
+    res = estimate_scan_poses(
+        inp.t_oxts,
+        inp.records,
+        inp.t_scans,
+        source=source,
+        scan_records=inp.scan_records if source == "oxts" else None,
+        source_name=inp.source_name,
+        t0_ns=inp.t0_ns,
+    )
     return res.T_world_imu, list(inp.problems) + list(res.problems)
 
 
 def _drive_calib(drive: RawDrive) -> dict:
     c = drive.calib
-    return {"P2": c.P_rect_20, "R0_rect": c.R_rect_00, "Tr_velo_to_cam": c.T_cam0_velo_unrect,
-            "T_velo_imu": c.T_velo_imu}
+    return {
+        "P2": c.P_rect_20,
+        "R0_rect": c.R_rect_00,
+        "Tr_velo_to_cam": c.T_cam0_velo_unrect,
+        "T_velo_imu": c.T_velo_imu,
+    }
 
 
-def drive_frame_jobs(drive: RawDrive, positions: Iterable[int], poses: np.ndarray | None, config: PrepConfig,
-                     calib: dict | None = None, slots: Iterable[int] | None = None, frame_ids=None,
-                     labels: bool = True) -> list[FrameJob]:
+def drive_frame_jobs(
+    drive: RawDrive,
+    positions: Iterable[int],
+    poses: np.ndarray | None,
+    config: PrepConfig,
+    calib: dict | None = None,
+    slots: Iterable[int] | None = None,
+    frame_ids=None,
+    labels: bool = True,
+) -> list[FrameJob]:
     """Jobs of the given frame positions of a raw drive (channels per the start-of-drive rule)."""
     calib = calib or _drive_calib(drive)
     ids = drive.frame_ids
@@ -462,19 +527,39 @@ def drive_frame_jobs(drive: RawDrive, positions: Iterable[int], poses: np.ndarra
         label_kind, label_path = "none", None
         if gt is not None and gt.has_road_masks():
             label_kind, label_path = "mask", gt.road_mask_path(int(ids[k]))
-        jobs.append(FrameJob(
-            slot=slot, frame_id=f"{int(ids[k]):010d}" if frame_ids is None else frame_ids[slot],
-            source=str(drive.path), category="", image_path=drive.image_path(int(ids[k])), channels=channels,
-            P2=calib["P2"], R0_rect=calib["R0_rect"], Tr_velo_to_cam=calib["Tr_velo_to_cam"],
-            Tr_cam_to_road=calib.get("Tr_cam_to_road"), label_kind=label_kind, label_path=label_path,
-            pose=None if poses is None else poses[k],
-            timestamp_ns=int(stamps[k])))
+        jobs.append(
+            FrameJob(
+                slot=slot,
+                frame_id=f"{int(ids[k]):010d}" if frame_ids is None else frame_ids[slot],
+                source=str(drive.path),
+                category="",
+                image_path=drive.image_path(int(ids[k])),
+                channels=channels,
+                P2=calib["P2"],
+                R0_rect=calib["R0_rect"],
+                Tr_velo_to_cam=calib["Tr_velo_to_cam"],
+                Tr_cam_to_road=calib.get("Tr_cam_to_road"),
+                label_kind=label_kind,
+                label_path=label_path,
+                pose=None if poses is None else poses[k],
+                timestamp_ns=int(stamps[k]),
+            )
+        )
     return jobs
 
 
-def run_kitti(drive_path: str | Path, out: str | Path, config: PrepConfig, frames: str | None = None,
-              shard: str | None = None, workers: int = 1, skip_bad: bool = False, overwrite: bool = False,
-              progress=None, compression: str = "lzf") -> RunSummary:
+def run_kitti(
+    drive_path: str | Path,
+    out: str | Path,
+    config: PrepConfig,
+    frames: str | None = None,
+    shard: str | None = None,
+    workers: int = 1,
+    skip_bad: bool = False,
+    overwrite: bool = False,
+    progress=None,
+    compression: str = "lzf",
+) -> RunSummary:
     """`adi-prep kitti`: one raw drive -> one cache."""
     try:
         drive = RawDrive(drive_path)
@@ -508,19 +593,35 @@ def run_kitti(drive_path: str | Path, out: str | Path, config: PrepConfig, frame
     if len(poses) != n:
         raise PipelineError(drive.path, f"{len(poses)} poses from source {config.pose_source!r} for {n} scans")
     jobs = drive_frame_jobs(drive, positions, poses, config)
-    params = config.to_dict() | {"scan_time_source": st.source, "timestamp_fallback": config.timestamp_fallback,
-                                 "drive": str(Path(drive_path).resolve()),
-                                 "frames": frames or ":",
-                                 "shard": f"{si}/{sn}", "compression": compression or "none"}
-    writer = CacheWriter(out, [j.frame_id for j in jobs], [j.source for j in jobs], ["" for _ in jobs], H, W,
-                         params, {"drive": str(Path(drive_path).resolve())}, overwrite=overwrite,
-                         compression=compression)
-    summary = RunSummary(out=Path(out), total=len(jobs), resumed=writer.resumed, problems=list(problems),
-                         up_to_date=writer.up_to_date)
+    params = config.to_dict() | {
+        "scan_time_source": st.source,
+        "timestamp_fallback": config.timestamp_fallback,
+        "drive": str(Path(drive_path).resolve()),
+        "frames": frames or ":",
+        "shard": f"{si}/{sn}",
+        "compression": compression or "none",
+    }
+    writer = CacheWriter(
+        out,
+        [j.frame_id for j in jobs],
+        [j.source for j in jobs],
+        ["" for _ in jobs],
+        H,
+        W,
+        params,
+        {"drive": str(Path(drive_path).resolve())},
+        overwrite=overwrite,
+        compression=compression,
+    )
+    summary = RunSummary(
+        out=Path(out), total=len(jobs), resumed=writer.resumed, problems=list(problems), up_to_date=writer.up_to_date
+    )
     summary.notes += writer.notes
     if writer.retrying:
-        summary.notes.append(f"{len(writer.retrying)} frame(s) left out by an earlier --skip-bad run are tried again "
-                             f"({', '.join(writer.retrying[:5])}{' ...' if len(writer.retrying) > 5 else ''})")
+        summary.notes.append(
+            f"{len(writer.retrying)} frame(s) left out by an earlier --skip-bad run are tried again "
+            f"({', '.join(writer.retrying[:5])}{' ...' if len(writer.retrying) > 5 else ''})"
+        )
     if writer.up_to_date:
         return summary
     try:
@@ -546,7 +647,7 @@ def split_road_frames(dataset, split: str) -> list:
         if max(f.index for f in group) > TRAIN_MAX_INDEX:  # the real benchmark: the public 3MT code's split
             train = [f for f in group if f.index <= TRAIN_MAX_INDEX]
         else:  # a smaller set (synthetic): the same 70/30 by position
-            train = group[:int(round(TRAIN_FRACTION * len(group)))]
+            train = group[: int(round(TRAIN_FRACTION * len(group)))]
         chosen = {id(f) for f in train}
         out += [f for f in group if (id(f) in chosen) == (split == "train")]
     return out
@@ -567,8 +668,11 @@ def _check_labelled_frames(dataset, frames: list, split: str, skip_bad: bool, pr
                 orphans.append(dataset.split_dir / "image_2" / f"{cat}_{idx}.png")
     for img in orphans:
         if not skip_bad:
-            raise PipelineError(img, "image not found, but its road ground truth exists (a frame of a labelled "
-                                     "split; --skip-bad leaves it out and reports it)")
+            raise PipelineError(
+                img,
+                "image not found, but its road ground truth exists (a frame of a labelled "
+                "split; --skip-bad leaves it out and reports it)",
+            )
         problems.append(f"left out {img.stem}: {img}: image not found (its ground truth exists)")
     kept = []
     for f in frames:
@@ -576,8 +680,11 @@ def _check_labelled_frames(dataset, frames: list, split: str, skip_bad: bool, pr
             kept.append(f)
             continue
         if not skip_bad:
-            raise PipelineError(f.gt_path, f"road ground truth of {f.name} not found (a frame of the labelled "
-                                           f"{split!r} split; --skip-bad leaves it out and reports it)")
+            raise PipelineError(
+                f.gt_path,
+                f"road ground truth of {f.name} not found (a frame of the labelled "
+                f"{split!r} split; --skip-bad leaves it out and reports it)",
+            )
         problems.append(f"left out {f.name}: {f.gt_path}: road ground truth not found")
     return kept
 
@@ -592,10 +699,21 @@ def _png_size(path: Path) -> tuple[int, int]:
     return img.shape[0], img.shape[1]
 
 
-def run_road(road_root: str | Path, out: str | Path, split: str, config: PrepConfig,
-             raw_root: str | Path | None = None, mapping: str | Path | None = None, shard: str | None = None,
-             workers: int = 1, skip_bad: bool = False, overwrite: bool = False, allow_missing_scans: bool = False,
-             progress=None, compression: str = "lzf") -> RunSummary:
+def run_road(
+    road_root: str | Path,
+    out: str | Path,
+    split: str,
+    config: PrepConfig,
+    raw_root: str | Path | None = None,
+    mapping: str | Path | None = None,
+    shard: str | None = None,
+    workers: int = 1,
+    skip_bad: bool = False,
+    overwrite: bool = False,
+    allow_missing_scans: bool = False,
+    progress=None,
+    compression: str = "lzf",
+) -> RunSummary:
     """`adi-prep road`: one split of the road benchmark -> one cache."""
     if split not in ROAD_SPLITS:
         raise ValueError(f"split must be one of {ROAD_SPLITS}, got {split!r}")
@@ -632,8 +750,13 @@ def run_road(road_root: str | Path, out: str | Path, split: str, config: PrepCon
                 raise PipelineError(exc.path, exc.problem) from None
             problems.append(f"left out {f.name}: {exc}")
             continue
-        calib = {"P2": c.P2, "R0_rect": c.R0_rect_4x4, "Tr_velo_to_cam": c.Tr_velo_to_cam_4x4,
-                 "Tr_cam_to_road": c.Tr_cam_to_road_4x4, "T_velo_imu": c.Tr_imu_to_velo_4x4}
+        calib = {
+            "P2": c.P2,
+            "R0_rect": c.R0_rect_4x4,
+            "Tr_velo_to_cam": c.Tr_velo_to_cam_4x4,
+            "Tr_cam_to_road": c.Tr_cam_to_road_4x4,
+            "T_velo_imu": c.Tr_imu_to_velo_4x4,
+        }
         label_kind = "road_gt" if f.has_ground_truth else "none"
         entry = mapping_d.get((kitti_split, f.name))
         job = None
@@ -652,8 +775,9 @@ def run_road(road_root: str | Path, out: str | Path, split: str, config: PrepCon
                     raise PipelineError(drive.path, f"frame {index} (mapped from {f.name}) not in the drive")
             except KittiFormatError as exc:
                 raise PipelineError(exc.path, exc.problem) from None
-            job = drive_frame_jobs(drive, [pos], poses, config, calib=calib, slots=[slot], frame_ids={slot: f.name},
-                                   labels=False)[0]
+            job = drive_frame_jobs(
+                drive, [pos], poses, config, calib=calib, slots=[slot], frame_ids={slot: f.name}, labels=False
+            )[0]
             job.source, job.category = str(dataset.split_dir), f.category
             job.image_path = f.image_path
             job.label_kind, job.label_path = label_kind, f.gt_path
@@ -661,38 +785,67 @@ def run_road(road_root: str | Path, out: str | Path, split: str, config: PrepCon
         if job is None:
             vp = f.velodyne_path
             channels = [[(vp, np.eye(4))]] if vp is not None else []
-            job = FrameJob(slot=slot, frame_id=f.name, source=str(dataset.split_dir), category=f.category,
-                           image_path=f.image_path, channels=channels, P2=calib["P2"], R0_rect=calib["R0_rect"],
-                           Tr_velo_to_cam=calib["Tr_velo_to_cam"], Tr_cam_to_road=calib["Tr_cam_to_road"],
-                           label_kind=label_kind, label_path=f.gt_path, standard=True,
-                           allow_missing_scans=allow_missing_scans)
+            job = FrameJob(
+                slot=slot,
+                frame_id=f.name,
+                source=str(dataset.split_dir),
+                category=f.category,
+                image_path=f.image_path,
+                channels=channels,
+                P2=calib["P2"],
+                R0_rect=calib["R0_rect"],
+                Tr_velo_to_cam=calib["Tr_velo_to_cam"],
+                Tr_cam_to_road=calib["Tr_cam_to_road"],
+                label_kind=label_kind,
+                label_path=f.gt_path,
+                standard=True,
+                allow_missing_scans=allow_missing_scans,
+            )
             if vp is None and not allow_missing_scans and not skip_bad:
-                raise PipelineError(f.velodyne_candidates[0],
-                                    f"velodyne scan of {f.name} not found (nor {f.velodyne_candidates[1]}); pass "
-                                    "--allow-missing-scans to write the frame with empty LiDAR channels, or "
-                                    "--skip-bad to leave it out")
+                raise PipelineError(
+                    f.velodyne_candidates[0],
+                    f"velodyne scan of {f.name} not found (nor {f.velodyne_candidates[1]}); pass "
+                    "--allow-missing-scans to write the frame with empty LiDAR channels, or "
+                    "--skip-bad to leave it out",
+                )
         jobs.append(job)
-    params = config.to_dict() | {"road_root": str(Path(road_root).resolve()), "split": split,
-                                 "split_rule": f"train: index <= {TRAIN_MAX_INDEX} per category (first "
-                                               f"{TRAIN_FRACTION:.0%} where no index > {TRAIN_MAX_INDEX}), "
-                                               "val: the rest, test: data_road/testing",
-                                 "raw_root": str(Path(raw_root).resolve()) if raw_root else None,
-                                 "mapping": str(Path(mapping).resolve()) if mapping else None,
-                                 "shard": f"{si}/{sn}", "allow_missing_scans": allow_missing_scans,
-                                 "compression": compression or "none"}
-    writer = CacheWriter(out, [f.name for f in frames], [str(dataset.split_dir)] * len(frames),
-                         [f.category for f in frames], H, W, params,
-                         {"road_root": str(Path(road_root).resolve()), "raw_drives": sorted(drives)},
-                         overwrite=overwrite, compression=compression)
-    summary = RunSummary(out=Path(out), total=len(frames), resumed=writer.resumed, problems=problems,
-                         up_to_date=writer.up_to_date)
+    params = config.to_dict() | {
+        "road_root": str(Path(road_root).resolve()),
+        "split": split,
+        "split_rule": f"train: index <= {TRAIN_MAX_INDEX} per category (first "
+        f"{TRAIN_FRACTION:.0%} where no index > {TRAIN_MAX_INDEX}), "
+        "val: the rest, test: data_road/testing",
+        "raw_root": str(Path(raw_root).resolve()) if raw_root else None,
+        "mapping": str(Path(mapping).resolve()) if mapping else None,
+        "shard": f"{si}/{sn}",
+        "allow_missing_scans": allow_missing_scans,
+        "compression": compression or "none",
+    }
+    writer = CacheWriter(
+        out,
+        [f.name for f in frames],
+        [str(dataset.split_dir)] * len(frames),
+        [f.category for f in frames],
+        H,
+        W,
+        params,
+        {"road_root": str(Path(road_root).resolve()), "raw_drives": sorted(drives)},
+        overwrite=overwrite,
+        compression=compression,
+    )
+    summary = RunSummary(
+        out=Path(out), total=len(frames), resumed=writer.resumed, problems=problems, up_to_date=writer.up_to_date
+    )
     summary.notes += writer.notes
     if writer.retrying:
-        summary.notes.append(f"{len(writer.retrying)} frame(s) left out by an earlier --skip-bad run are tried again "
-                             f"({', '.join(writer.retrying[:5])}{' ...' if len(writer.retrying) > 5 else ''})")
+        summary.notes.append(
+            f"{len(writer.retrying)} frame(s) left out by an earlier --skip-bad run are tried again "
+            f"({', '.join(writer.retrying[:5])}{' ...' if len(writer.retrying) > 5 else ''})"
+        )
     if n_temporal and config.adi_mode == "temporal":
-        summary.notes.append(f"{n_temporal} of {len(frames)} frames with 3-channel ADIs through the mapping, "
-                             "the rest standard ADIs")
+        summary.notes.append(
+            f"{n_temporal} of {len(frames)} frames with 3-channel ADIs through the mapping, the rest standard ADIs"
+        )
     if writer.up_to_date:
         return summary
     try:

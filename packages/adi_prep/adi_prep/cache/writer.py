@@ -141,9 +141,19 @@ def left_out_frames(path: str | Path) -> list[str]:
 class CacheWriter:
     """Write (or resume) one cache file; see the module docstring for the rules."""
 
-    def __init__(self, out: str | Path, frame_ids: list[str], sources: list[str], categories: list[str],
-                 height: int, width: int, params: dict, source_paths: dict | list, overwrite: bool = False,
-                 compression: str = "lzf") -> None:
+    def __init__(
+        self,
+        out: str | Path,
+        frame_ids: list[str],
+        sources: list[str],
+        categories: list[str],
+        height: int,
+        width: int,
+        params: dict,
+        source_paths: dict | list,
+        overwrite: bool = False,
+        compression: str = "lzf",
+    ) -> None:
         self.out = Path(out)
         self.partial = partial_path(self.out)
         self.frame_ids = list(frame_ids)
@@ -221,11 +231,15 @@ class CacheWriter:
         H, W, N = self.height, self.width, self.n
         for name, (dtype, shape) in FRAME_DATASETS.items():
             s = shape(H, W)
-            comp = {"compression": compression} if compression and not (name in RAW_UNDER_LZF and
-                                                                         compression == "lzf") else {}
+            comp = (
+                {"compression": compression}
+                if compression and not (name in RAW_UNDER_LZF and compression == "lzf")
+                else {}
+            )
             # Fletcher-32 per chunk (= per frame): a damaged frame is a read error, never silently wrong data
-            f.create_dataset(name, shape=(N, *s), dtype=dtype, chunks=(1, *s), fillvalue=FILL.get(name, 0),
-                             fletcher32=True, **comp)
+            f.create_dataset(
+                name, shape=(N, *s), dtype=dtype, chunks=(1, *s), fillvalue=FILL.get(name, 0), fletcher32=True, **comp
+            )
         strs = {"frame_ids": self.frame_ids, "sources": self.sources, "categories": list(categories)}
         for name in STR_DATASETS:
             f.create_dataset(name, data=np.array(strs[name], dtype=object), dtype=h5py.string_dtype())
@@ -269,8 +283,10 @@ class CacheWriter:
             for i in bad:
                 f["written"][i] = False
             f.flush()
-            self.notes.append(f"{self.partial}: {len(bad)} written frame(s) failed their checksum and are written "
-                              f"again ({', '.join(self.frame_ids[i] for i in bad[:5])})")
+            self.notes.append(
+                f"{self.partial}: {len(bad)} written frame(s) failed their checksum and are written "
+                f"again ({', '.join(self.frame_ids[i] for i in bad[:5])})"
+            )
 
     def frame_bytes(self) -> int:
         """Uncompressed bytes of one frame's arrays (the room a write may need before compression)."""
@@ -293,9 +309,12 @@ class CacheWriter:
         if room < need:
             kept = int(np.count_nonzero(self.file["written"][()])) if self.file is not None else 0
             why = "disk full" if room == free else "file size limit (ulimit -f) reached"
-            raise CacheError(target, f"{why} while writing it: {kept} frames kept ({room / 1e6:.1f} MB left, a "
-                                     f"frame may need {need / 1e6:.1f} MB); make room and rerun the same command "
-                                     "to resume")
+            raise CacheError(
+                target,
+                f"{why} while writing it: {kept} frames kept ({room / 1e6:.1f} MB left, a "
+                f"frame may need {need / 1e6:.1f} MB); make room and rerun the same command "
+                "to resume",
+            )
 
     def write(self, i: int, rec: FrameRecord) -> None:
         """Write frame ``i`` (arrays, metadata, then its ``written`` flag) and flush."""
@@ -303,8 +322,10 @@ class CacheWriter:
         self.check_room(self.frame_bytes() + 1_000_000)
         h, w = rec.rgb.shape[:2]
         if h > self.height or w > self.width:
-            raise CacheError(self.partial, f"frame {self.frame_ids[i]} is {h}x{w}, larger than the cache's "
-                                           f"{self.height}x{self.width}")
+            raise CacheError(
+                self.partial,
+                f"frame {self.frame_ids[i]} is {h}x{w}, larger than the cache's {self.height}x{self.width}",
+            )
         for name in FRAME_DATASETS:
             arr = np.asarray(getattr(rec, name))
             if arr.shape[:2] != (h, w):

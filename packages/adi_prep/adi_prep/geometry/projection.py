@@ -102,9 +102,15 @@ def zbuffer_nearest(linear: np.ndarray, depth: np.ndarray) -> np.ndarray:
     return key[first] & ((1 << idx_bits) - 1)
 
 
-def project_to_image(points_velo: np.ndarray, P_velo_to_img: np.ndarray, height: int, width: int,
-                     T_t_s: np.ndarray | None = None, min_depth: float = DEFAULT_MIN_DEPTH,
-                     nearest_by: str = "depth") -> Projection:
+def project_to_image(
+    points_velo: np.ndarray,
+    P_velo_to_img: np.ndarray,
+    height: int,
+    width: int,
+    T_t_s: np.ndarray | None = None,
+    min_depth: float = DEFAULT_MIN_DEPTH,
+    nearest_by: str = "depth",
+) -> Projection:
     """Project (N, >=3) velodyne points; keep those in front (w > min_depth) and inside, nearest per pixel.
 
     ``nearest_by``: "depth" (camera z, the default) or "range" (distance from the LiDAR, PLARD's z-buffer).
@@ -158,8 +164,15 @@ def project_to_image(points_velo: np.ndarray, P_velo_to_img: np.ndarray, height:
         xyz_t = xyz_all.take(win, axis=0)
     else:
         raise ValueError(f"nearest_by must be 'depth' or 'range', got {nearest_by!r}")
-    return Projection(u=u.take(win), v=v.take(win), xyz=np.ascontiguousarray(xyz_t, dtype=np.float32),
-                      depth=depth.take(win), index=sel.astype(np.int64), height=int(height), width=int(width))
+    return Projection(
+        u=u.take(win),
+        v=v.take(win),
+        xyz=np.ascontiguousarray(xyz_t, dtype=np.float32),
+        depth=depth.take(win),
+        index=sel.astype(np.int64),
+        height=int(height),
+        width=int(width),
+    )
 
 
 def _affine_row(cols, m: np.ndarray) -> np.ndarray:
@@ -194,5 +207,12 @@ def merge_projections(projections: list[Projection]) -> Projection:
     xyz = np.concatenate([p.xyz for p in projections])
     index = np.concatenate([p.index for p in projections])
     win = zbuffer_nearest(v.astype(np.int64) * W + u, depth)
-    return Projection(u=u.take(win), v=v.take(win), xyz=xyz.take(win, axis=0), depth=depth.take(win),
-                      index=index.take(win), height=H, width=W)
+    return Projection(
+        u=u.take(win),
+        v=v.take(win),
+        xyz=xyz.take(win, axis=0),
+        depth=depth.take(win),
+        index=index.take(win),
+        height=H,
+        width=W,
+    )

@@ -50,8 +50,9 @@ def relative_velo_transform(T_world_imu_t: np.ndarray, T_world_imu_s: np.ndarray
     return Tvi @ invert_rigid(T_world_imu_t) @ as_homogeneous(T_world_imu_s) @ invert_rigid(Tvi)
 
 
-def previous_scan_indices(t: int, lags: Sequence[int] = (1, 2), first: int = 0,
-                          available: Sequence[bool] | None = None) -> list[int]:
+def previous_scan_indices(
+    t: int, lags: Sequence[int] = (1, 2), first: int = 0, available: Sequence[bool] | None = None
+) -> list[int]:
     """Scan used for each lag k: t-k if it exists, else the nearest existing scan after it (up to t itself).
 
     The start-of-drive rule of the 3-channel ADI: at t = first, channels 1 and 2 reuse scan t; at t = first + 1,

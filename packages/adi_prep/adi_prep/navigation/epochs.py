@@ -59,8 +59,9 @@ def imu_from_records(rec: np.ndarray, source: str = "OXTS") -> tuple[np.ndarray,
     return f_all, w_all, problems
 
 
-def clean_epochs(t: np.ndarray, f_b: np.ndarray, w_b: np.ndarray, hole_factor: float = 3.0,
-                 source: str = "OXTS") -> Epochs:
+def clean_epochs(
+    t: np.ndarray, f_b: np.ndarray, w_b: np.ndarray, hole_factor: float = 3.0, source: str = "OXTS"
+) -> Epochs:
     """Apply the timestamp policy of the module docstring; t (N,) seconds, f_b/w_b (N, 3) FRD."""
     t = np.asarray(t, dtype=float)
     n = t.shape[0]
@@ -94,10 +95,10 @@ def clean_epochs(t: np.ndarray, f_b: np.ndarray, w_b: np.ndarray, hole_factor: f
     ts, fs, ws, rs = [], [], [], []
     prev = 0
     for j in holes:
-        ts.append(tk[prev:j + 1])
-        fs.append(f_b[idx[prev:j + 1]])
-        ws.append(w_b[idx[prev:j + 1]])
-        rs.append(idx[prev:j + 1])
+        ts.append(tk[prev : j + 1])
+        fs.append(f_b[idx[prev : j + 1]])
+        ws.append(w_b[idx[prev : j + 1]])
+        rs.append(idx[prev : j + 1])
         m = int(math.ceil(dt[j] / med - 1e-6))
         a = np.arange(1, m) / m
         ts.append(tk[j] + a * dt[j])

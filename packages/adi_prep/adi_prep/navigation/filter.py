@@ -88,8 +88,11 @@ class StateLayout:
 
     def describe(self) -> str:
         """E.g. '21 states: 15 navigation + 3 OXTS position error + 3 OXTS attitude error'."""
-        extra = [name for on, name in ((self.pos_error, "3 OXTS position error"),
-                                       (self.att_error, "3 OXTS attitude error")) if on]
+        extra = [
+            name
+            for on, name in ((self.pos_error, "3 OXTS position error"), (self.att_error, "3 OXTS attitude error"))
+            if on
+        ]
         return f"{self.n} states: " + " + ".join(["15 navigation"] + extra)
 
 
@@ -101,9 +104,16 @@ def position_scale(L: np.ndarray, h: np.ndarray) -> np.ndarray:
     return np.stack([R_N + h, (R_E + h) * np.cos(L), np.ones_like(L * h)], axis=-1)
 
 
-def error_state_F(L: np.ndarray, h: np.ndarray, v_ned: np.ndarray, C_b_n: np.ndarray, f_ib_b: np.ndarray,
-                  tau_bias_a: float | None = None, tau_bias_g: float | None = None,
-                  tau_meas: float | None = None) -> np.ndarray:
+def error_state_F(
+    L: np.ndarray,
+    h: np.ndarray,
+    v_ned: np.ndarray,
+    C_b_n: np.ndarray,
+    f_ib_b: np.ndarray,
+    tau_bias_a: float | None = None,
+    tau_bias_g: float | None = None,
+    tau_meas: float | None = None,
+) -> np.ndarray:
     """System matrices F (N, 18, 18) of Groves' NED error equations (eqs. 14.64-14.71, reference.md §3).
 
     Vectorised over N epochs; position rows/columns scaled to metres (see module docstring). Biases are random
@@ -144,7 +154,7 @@ def error_state_F(L: np.ndarray, h: np.ndarray, v_ned: np.ndarray, C_b_n: np.nda
     F[:, 4, 5] = ve / re + 2.0 * w * cL
     F[:, 5, 3] = -2.0 * vn / rn
     F[:, 5, 4] = -2.0 * ve / re - 2.0 * w * cL
-    F[:, 3, 6] = -ve**2 / (re * cL**2) - 2.0 * ve * w * cL
+    F[:, 3, 6] = -(ve**2) / (re * cL**2) - 2.0 * ve * w * cL
     F[:, 3, 8] = ve**2 * tL / re**2 - vn * vd / rn**2
     F[:, 4, 6] = vn * ve / (re * cL**2) + 2.0 * vn * w * cL - 2.0 * vd * w * sL
     F[:, 4, 8] = -(vn * ve * tL + ve * vd) / re**2
@@ -201,10 +211,17 @@ def _slow_F(L: float, h: float, vn: float, ve: float, vd: float) -> np.ndarray:
     return F
 
 
-def error_state_F_segment(L: float, h: float, v_ned: np.ndarray, C_b_n: np.ndarray, f_ib_b: np.ndarray,
-                          tau_bias_a: float | None = None, tau_bias_g: float | None = None,
-                          tau_meas: float | np.ndarray | None = None, tau_att_meas: float | None = None
-                          ) -> np.ndarray:
+def error_state_F_segment(
+    L: float,
+    h: float,
+    v_ned: np.ndarray,
+    C_b_n: np.ndarray,
+    f_ib_b: np.ndarray,
+    tau_bias_a: float | None = None,
+    tau_bias_g: float | None = None,
+    tau_meas: float | np.ndarray | None = None,
+    tau_att_meas: float | None = None,
+) -> np.ndarray:
     """error_state_F for the epochs of one short segment (N, 18, 18), cheaper; (N, 21, 21) with tau_att_meas.
 
     tau_meas: correlation time(s) of the OXTS position error states (scalar or one per axis);
@@ -236,8 +253,9 @@ def error_state_F_segment(L: float, h: float, v_ned: np.ndarray, C_b_n: np.ndarr
     return F
 
 
-def discretize(F: np.ndarray, tau: np.ndarray, q_psd: np.ndarray,
-               q_extra: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def discretize(
+    F: np.ndarray, tau: np.ndarray, q_psd: np.ndarray, q_extra: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """First-order Phi = I + F tau and Q = (Phi Q' Phi^T + Q')/2 with Q' = diag(q_psd) tau (Groves eq. 14.8x).
 
     q_psd (nx,) or per epoch (N, nx): noise PSDs [S_rg x3, S_ra x3, 0 x3, S_bad x3, S_bgd x3, then the OXTS error
@@ -279,9 +297,15 @@ def kf_update(kf: KalmanFilter, z: np.ndarray, R: np.ndarray, H: np.ndarray) -> 
         raise RuntimeError(f"filterpy returned a state of shape {kf.x.shape}")
 
 
-def rts_smooth_reference(x_post: np.ndarray, P_post: np.ndarray, Phi: np.ndarray, Q: np.ndarray,
-               x_prior: np.ndarray, corrections: np.ndarray | None = None,
-               chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+def rts_smooth_reference(
+    x_post: np.ndarray,
+    P_post: np.ndarray,
+    Phi: np.ndarray,
+    Q: np.ndarray,
+    x_prior: np.ndarray,
+    corrections: np.ndarray | None = None,
+    chunk: int = 4096,
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-epoch fixed-interval Rauch-Tung-Striebel smoother (error state, with resets): the tests' oracle.
 
     x_post (N, 18), P_post (N, 18, 18): filtered error state and covariance at each epoch, relative to the
@@ -319,9 +343,17 @@ def rts_smooth_reference(x_post: np.ndarray, P_post: np.ndarray, Phi: np.ndarray
     return xs, Ps
 
 
-def rts_smooth(x_post: np.ndarray, P_post: np.ndarray, Phi: np.ndarray, x_prior: np.ndarray,
-               updates: np.ndarray, P_prior_updates: np.ndarray, corrections: np.ndarray | None = None,
-               cov_epochs: np.ndarray | None = None, chunk: int = 8192) -> tuple[np.ndarray, np.ndarray]:
+def rts_smooth(
+    x_post: np.ndarray,
+    P_post: np.ndarray,
+    Phi: np.ndarray,
+    x_prior: np.ndarray,
+    updates: np.ndarray,
+    P_prior_updates: np.ndarray,
+    corrections: np.ndarray | None = None,
+    cov_epochs: np.ndarray | None = None,
+    chunk: int = 8192,
+) -> tuple[np.ndarray, np.ndarray]:
     """The same smoother as rts_smooth_reference, vectorised over the epochs between measurement updates.
 
     updates (U,) increasing epoch indices where a measurement update happened, P_prior_updates (U, 18, 18) the
@@ -386,11 +418,11 @@ def rts_smooth(x_post: np.ndarray, P_post: np.ndarray, Phi: np.ndarray, x_prior:
     order = np.argsort(off, kind="stable")
     bounds = np.searchsorted(off[order], np.arange(1, off.max() + 2))
     for o in range(1, off.max() + 1):
-        idx = order[bounds[o - 1]:bounds[o]]
+        idx = order[bounds[o - 1] : bounds[o]]
         w[idx] = np.einsum("nji,nj->ni", Phi[idx], u[kb[idx]] if o == 1 else w[idx + 1])
     xs[other] = x_post[other] + np.einsum("nij,nj->ni", P_post[other], w[other])
     for s0 in range(0, len(cov_other), chunk):
-        j = cov_other[s0:s0 + chunk]
+        j = cov_other[s0 : s0 + chunk]
         g = G[g_of[j]]
         Ps[j] = P_post[j] + g @ dP[kb[j]] @ np.swapaxes(g, -1, -2)
     return xs, Ps

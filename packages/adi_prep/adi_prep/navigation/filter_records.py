@@ -84,8 +84,11 @@ class NavConfig:
     hole_factor: float = 3.0
 
     def __post_init__(self) -> None:
-        for name, value, allowed in (("loop", self.loop, LOOPS), ("filter_states", self.filter_states, FILTER_STATES),
-                                     ("attitude_aiding", self.attitude_aiding, ATTITUDE_AIDING)):
+        for name, value, allowed in (
+            ("loop", self.loop, LOOPS),
+            ("filter_states", self.filter_states, FILTER_STATES),
+            ("attitude_aiding", self.attitude_aiding, ATTITUDE_AIDING),
+        ):
             if value not in allowed:
                 raise NavigationError(f"{name} must be one of {allowed}, got {value!r}")
         resolve_averaging(self.imu_average, np.array([0.1]))
@@ -94,13 +97,19 @@ class NavConfig:
         """The configuration in force for 10 Hz point samples (as is) or ~100 Hz interval means (extract_*)."""
         if point_samples:
             return self
-        return replace(self, pos_white_sigma=self.extract_pos_white_sigma,
-                       pos_wander_psd=self.extract_pos_wander_psd)
+        return replace(self, pos_white_sigma=self.extract_pos_white_sigma, pos_wander_psd=self.extract_pos_wander_psd)
 
     def sensor_psd(self) -> np.ndarray:
         """The 15 diagonal sensor PSDs [S_rg x3, S_ra x3, 0 x3, S_bad x3, S_bgd x3] (reference.md §3)."""
-        return np.concatenate([np.full(3, self.gyro_noise_psd), np.full(3, self.accel_noise_psd), np.zeros(3),
-                               np.full(3, self.accel_bias_psd), np.full(3, self.gyro_bias_psd)])
+        return np.concatenate(
+            [
+                np.full(3, self.gyro_noise_psd),
+                np.full(3, self.accel_noise_psd),
+                np.zeros(3),
+                np.full(3, self.accel_bias_psd),
+                np.full(3, self.gyro_bias_psd),
+            ]
+        )
 
     def pos_error_psd(self, pos_sigma: float) -> np.ndarray:
         """Driving PSD q (m^2/s, north, east, up) of the OXTS position error states: pos_wander_psd when set
@@ -243,9 +252,16 @@ def measurements_from_records(t: np.ndarray, rec: np.ndarray, w_b: np.ndarray, c
         pos_res[order[1:]] = np.nan_to_num(position_velocity_residual(tt, rec[order]), nan=1e6)
         att_res[order[1:]] = np.nan_to_num(attitude_gyro_residual(tt, C[order], w_b[order]), nan=1e6)
     per_axis = cfg.accuracy_per_axis
-    return Measurements(pos, vel, np.maximum(np.nan_to_num(pa, nan=0.0) * per_axis, cfg.min_pos_sigma),
-                        np.maximum(np.nan_to_num(va, nan=0.0) * per_axis, cfg.min_vel_sigma), usable, C,
-                        pos_res, att_res)
+    return Measurements(
+        pos,
+        vel,
+        np.maximum(np.nan_to_num(pa, nan=0.0) * per_axis, cfg.min_pos_sigma),
+        np.maximum(np.nan_to_num(va, nan=0.0) * per_axis, cfg.min_vel_sigma),
+        usable,
+        C,
+        pos_res,
+        att_res,
+    )
 
 
 @dataclass

@@ -63,15 +63,31 @@ def drive_row(drive: Path, cfg: NavConfig) -> DriveRow:
     ri = r[m]
     C_ox = C_b_n_from_kitti_euler(rec["roll"][ri], rec["pitch"][ri], rec["yaw"][ri])
     att = np.degrees(rotation_angle(sol.C_b_n[m] @ np.swapaxes(C_ox, -1, -2)))
-    e, n, _ = pymap3d.geodetic2enu(np.degrees(sol.pos[m, 0]), np.degrees(sol.pos[m, 1]), sol.pos[m, 2],
-                                   rec["lat"][ri], rec["lon"][ri], rec["alt"][ri])
+    e, n, _ = pymap3d.geodetic2enu(
+        np.degrees(sol.pos[m, 0]),
+        np.degrees(sol.pos[m, 1]),
+        sol.pos[m, 2],
+        rec["lat"][ri],
+        rec["lon"][ri],
+        rec["alt"][ri],
+    )
     hor = np.hypot(e, n)
     pa = np.maximum(np.asarray(rec["pos_accuracy"][ri], dtype=float), 1e-3)
     res = np.vstack([np.zeros((1, 3)), position_velocity_residual(t, rec)])
     unexpl = unexplained_motion(np.nan_to_num(res, nan=0.0), t, UNEXPLAINED_WINDOW_S)
-    return DriveRow(drive.name, len(rec), run.layout.n, nis, len(run.rejected) / max(1, len(run.innovations)),
-                    len(run.steps), len(run.reconvergences), float(att.max()), float(hor.max()),
-                    float(np.max(hor / pa)), float(unexpl.max()))
+    return DriveRow(
+        drive.name,
+        len(rec),
+        run.layout.n,
+        nis,
+        len(run.rejected) / max(1, len(run.innovations)),
+        len(run.steps),
+        len(run.reconvergences),
+        float(att.max()),
+        float(hor.max()),
+        float(np.max(hor / pa)),
+        float(unexpl.max()),
+    )
 
 
 def summarise(rows: list[DriveRow]) -> dict:
@@ -82,15 +98,23 @@ def summarise(rows: list[DriveRow]) -> dict:
     hor = np.array([r.max_horizontal_over_accuracy for r in ok])
     clean = [r for r in ok if r.oxts_unexplained_m <= 0.5]
     return {
-        "drives": len(rows), "ran": len(ok), "failed": [r.drive for r in rows if r.error],
-        "nis_median": float(np.median(nis)), "nis_in_0.3_3_fraction": float(np.mean((nis >= 0.3) & (nis <= 3))),
-        "att_departure_p90_deg": float(np.percentile(att, 90)), "att_departure_max_deg": float(att.max()),
+        "drives": len(rows),
+        "ran": len(ok),
+        "failed": [r.drive for r in rows if r.error],
+        "nis_median": float(np.median(nis)),
+        "nis_in_0.3_3_fraction": float(np.mean((nis >= 0.3) & (nis <= 3))),
+        "att_departure_p90_deg": float(np.percentile(att, 90)),
+        "att_departure_max_deg": float(att.max()),
         "horizontal_within_3x_accuracy_fraction": float(np.mean(hor <= 3.0)),
         "drives_oxts_consistent_0.5m": len(clean),
-        "horizontal_within_3x_accuracy_on_consistent_drives": float(np.mean(
-            [r.max_horizontal_over_accuracy <= 3.0 for r in clean])) if clean else float("nan"),
+        "horizontal_within_3x_accuracy_on_consistent_drives": float(
+            np.mean([r.max_horizontal_over_accuracy <= 3.0 for r in clean])
+        )
+        if clean
+        else float("nan"),
         "steps_on_consistent_drives": int(sum(r.steps for r in clean)),
-        "steps_total": int(sum(r.steps for r in ok)), "reconvergences_total": int(sum(r.reconvergences for r in ok)),
+        "steps_total": int(sum(r.steps for r in ok)),
+        "reconvergences_total": int(sum(r.reconvergences for r in ok)),
     }
 
 
@@ -103,17 +127,35 @@ def write_fleet_report(out: Path, rows: list[DriveRow], title: str) -> dict:
 
     out.mkdir(parents=True, exist_ok=True)
     summary = summarise(rows)
-    (out / "fleet.json").write_text(json.dumps({"title": title, "summary": summary,
-                                                "drives": [asdict(r) for r in rows]}, indent=1))
-    cols = ["drive", "records", "states", "mean_nis_per_dim", "rejected_fraction", "steps", "reconvergences",
-            "max_att_departure_deg", "max_horizontal_departure_m", "max_horizontal_over_accuracy",
-            "oxts_unexplained_m"]
-    lines = [f"# {title}", "", "## Summary", ""] + [f"- {k}: {v}" for k, v in summary.items()] + ["", "## Drives", "",
-             "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    (out / "fleet.json").write_text(
+        json.dumps({"title": title, "summary": summary, "drives": [asdict(r) for r in rows]}, indent=1)
+    )
+    cols = [
+        "drive",
+        "records",
+        "states",
+        "mean_nis_per_dim",
+        "rejected_fraction",
+        "steps",
+        "reconvergences",
+        "max_att_departure_deg",
+        "max_horizontal_departure_m",
+        "max_horizontal_over_accuracy",
+        "oxts_unexplained_m",
+    ]
+    lines = (
+        [f"# {title}", "", "## Summary", ""]
+        + [f"- {k}: {v}" for k, v in summary.items()]
+        + ["", "## Drives", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    )
     for r in rows:
         d = asdict(r)
-        lines.append("| " + " | ".join(f"{d[c]:.3g}" if isinstance(d[c], float) else str(d[c]) for c in cols)
-                     + " |" + (f" error: {r.error}" if r.error else ""))
+        lines.append(
+            "| "
+            + " | ".join(f"{d[c]:.3g}" if isinstance(d[c], float) else str(d[c]) for c in cols)
+            + " |"
+            + (f" error: {r.error}" if r.error else "")
+        )
     (out / "fleet.md").write_text("\n".join(lines) + "\n")
     ok = [r for r in rows if not r.error]
     fig, ax = plt.subplots(3, 1, figsize=(12, 8), sharex=True)

@@ -64,14 +64,14 @@ def rot_z(a: np.ndarray | float) -> np.ndarray:
     return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
 
 
-def C_enu_flu_from_kitti_euler(roll: np.ndarray | float, pitch: np.ndarray | float,
-                               yaw: np.ndarray | float) -> np.ndarray:
+def C_enu_flu_from_kitti_euler(
+    roll: np.ndarray | float, pitch: np.ndarray | float, yaw: np.ndarray | float
+) -> np.ndarray:
     """KITTI attitude R_enu<-flu = Rz(yaw) Ry(pitch) Rx(roll) (reference.md §1), shape (..., 3, 3)."""
     return rot_z(yaw) @ rot_y(pitch) @ rot_x(roll)
 
 
-def C_b_n_from_kitti_euler(roll: np.ndarray | float, pitch: np.ndarray | float,
-                           yaw: np.ndarray | float) -> np.ndarray:
+def C_b_n_from_kitti_euler(roll: np.ndarray | float, pitch: np.ndarray | float, yaw: np.ndarray | float) -> np.ndarray:
     """Groves' C_b^n (FRD body -> NED) = T_ned<-enu Rz(yaw) Ry(pitch) Rx(roll) diag(1,-1,-1), reference.md §1."""
     return T_NED_ENU @ C_enu_flu_from_kitti_euler(roll, pitch, yaw) @ D_FLU_FRD
 
@@ -108,8 +108,9 @@ def C_ecef_enu(lat: np.ndarray | float, lon: np.ndarray | float) -> np.ndarray:
     return np.stack([east, north, up], -1)
 
 
-def T_world_imu_from_geodetic(lat: np.ndarray, lon: np.ndarray, alt: np.ndarray, C_enu_body_flu: np.ndarray,
-                             lat0: float, lon0: float, alt0: float) -> np.ndarray:
+def T_world_imu_from_geodetic(
+    lat: np.ndarray, lon: np.ndarray, alt: np.ndarray, C_enu_body_flu: np.ndarray, lat0: float, lon0: float, alt0: float
+) -> np.ndarray:
     """4x4 poses T_world<-imu (N, 4, 4); world = ENU tangent plane at (lat0, lon0, alt0).
 
     lat/lon in degrees, alt in metres (as in OXTS records). The position uses pymap3d's exact geodetic2enu; the
@@ -132,8 +133,9 @@ def T_world_imu_from_geodetic(lat: np.ndarray, lon: np.ndarray, alt: np.ndarray,
     return T
 
 
-def geodetic_from_world(T_world_imu: np.ndarray, lat0: float, lon0: float,
-                        alt0: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def geodetic_from_world(
+    T_world_imu: np.ndarray, lat0: float, lon0: float, alt0: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Inverse of T_world_imu_from_geodetic: (lat deg, lon deg, alt m, C_enu<-flu local) from world poses."""
     T = np.asarray(T_world_imu, dtype=float).reshape(-1, 4, 4)
     lat, lon, alt = pymap3d.enu2geodetic(T[:, 0, 3], T[:, 1, 3], T[:, 2, 3], lat0, lon0, alt0, deg=True)

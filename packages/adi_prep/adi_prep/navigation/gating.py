@@ -60,8 +60,9 @@ class MeasurementGroup:
     R_diag: np.ndarray
 
 
-def measurement_groups(inp: FilterInputs, cfg: NavConfig, r: int, pos: np.ndarray, vel: np.ndarray,
-                       att: np.ndarray, dt_aid: float) -> list[MeasurementGroup]:
+def measurement_groups(
+    inp: FilterInputs, cfg: NavConfig, r: int, pos: np.ndarray, vel: np.ndarray, att: np.ndarray, dt_aid: float
+) -> list[MeasurementGroup]:
     """Position (+ attitude with aiding, + velocity if asked) measurement groups of record r at the nominal."""
     lay, meas = inp.layout, inp.meas
     H_pos = np.zeros((3, lay.n))
@@ -140,9 +141,19 @@ def _take_step(inp: FilterInputs, st: PassState, g: MeasurementGroup, y: np.ndar
         st.P = _inflate_nav(st.P, max(1.0, d2_now / len(y)))
 
 
-def gate_groups(inp: FilterInputs, cfg: NavConfig, st: PassState, groups: list[MeasurementGroup], t_k: float, r: int,
-                rank: int, jumps: dict[str, np.ndarray], gates: dict[int, float],
-                out_steps: list[OxtsStep], out_reconv: list[Reconvergence]) -> list[Innovation]:
+def gate_groups(
+    inp: FilterInputs,
+    cfg: NavConfig,
+    st: PassState,
+    groups: list[MeasurementGroup],
+    t_k: float,
+    r: int,
+    rank: int,
+    jumps: dict[str, np.ndarray],
+    gates: dict[int, float],
+    out_steps: list[OxtsStep],
+    out_reconv: list[Reconvergence],
+) -> list[Innovation]:
     """Decide each group (update / rejected / step / reconverged, module docstring); may widen or inflate st.P.
 
     Position, with the OXTS having jumped relative to its velocity since the last accepted update: rejected; a
@@ -174,35 +185,56 @@ def gate_groups(inp: FilterInputs, cfg: NavConfig, st: PassState, groups: list[M
         if action != "rejected":
             st.first_reject_t[g.kind] = None
             st.last_ok[g.kind] = rank
-        infos.append(Innovation(t_k, r, g.kind, y.copy(), np.diag(S).copy(), d2, action != "rejected", action,
-                                g.R_diag.copy()))
+        infos.append(
+            Innovation(t_k, r, g.kind, y.copy(), np.diag(S).copy(), d2, action != "rejected", action, g.R_diag.copy())
+        )
     return infos
 
 
-def summarise_run(run_problems: list[str], infos: list[Innovation], steps: list[OxtsStep],
-               reconv: list[Reconvergence], cfg: NavConfig, source: str) -> None:
+def summarise_run(
+    run_problems: list[str],
+    infos: list[Innovation],
+    steps: list[OxtsStep],
+    reconv: list[Reconvergence],
+    cfg: NavConfig,
+    source: str,
+) -> None:
     """Append the run's rejections, steps and re-convergences to its problems."""
     rej = [i for i in infos if not i.accepted]
     if rej:
-        kinds = ", ".join(f"{sum(i.kind == k for i in rej)} {k}" for k in ("position", "attitude", "velocity")
-                          if any(i.kind == k for i in rej))
-        run_problems.append(f"{source}: {len(rej)} measurements rejected by the chi-square gate "
-                            f"(p={cfg.gate_probability}; {kinds}); first at t={rej[0].t:.2f} s")
+        kinds = ", ".join(
+            f"{sum(i.kind == k for i in rej)} {k}"
+            for k in ("position", "attitude", "velocity")
+            if any(i.kind == k for i in rej)
+        )
+        run_problems.append(
+            f"{source}: {len(rej)} measurements rejected by the chi-square gate "
+            f"(p={cfg.gate_probability}; {kinds}); first at t={rej[0].t:.2f} s"
+        )
     for s in steps:
         unit = "m" if s.kind == "position" else "rad"
-        run_problems.append(f"{source}: OXTS {s.kind} stepped by {np.linalg.norm(s.step):.3f} {unit} at "
-                            f"t={s.t:.2f} s (it jumped relative to its own velocity/gyro and stayed; rejected for "
-                            f"{s.rejected_s:.1f} s): taken as a step of its error")
+        run_problems.append(
+            f"{source}: OXTS {s.kind} stepped by {np.linalg.norm(s.step):.3f} {unit} at "
+            f"t={s.t:.2f} s (it jumped relative to its own velocity/gyro and stayed; rejected for "
+            f"{s.rejected_s:.1f} s): taken as a step of its error"
+        )
     if reconv:
         worst = max(reconv, key=lambda c: c.departure if c.kind == "position" else 0.0)
-        run_problems.append(f"{source}: the filter departed from a self-consistent OXTS {len(reconv)} times "
-                            f"(first at t={reconv[0].t:.2f} s, largest position departure {worst.departure:.3f} "
-                            "m): re-converged by inflating its covariance (not an OXTS step)")
+        run_problems.append(
+            f"{source}: the filter departed from a self-consistent OXTS {len(reconv)} times "
+            f"(first at t={reconv[0].t:.2f} s, largest position departure {worst.departure:.3f} "
+            "m): re-converged by inflating its covariance (not an OXTS step)"
+        )
 
 
-def measurement_noise_scales(run: FilterRun, t_rec: np.ndarray, scales: tuple[np.ndarray, np.ndarray],
-                             window_s: float, floor: float = 0.01, cap: float = 10.0
-                             ) -> tuple[np.ndarray, np.ndarray]:
+def measurement_noise_scales(
+    run: FilterRun,
+    t_rec: np.ndarray,
+    scales: tuple[np.ndarray, np.ndarray],
+    window_s: float,
+    floor: float = 0.01,
+    cap: float = 10.0,
+) -> tuple[np.ndarray, np.ndarray]:
     """Windowed covariance matching (Mehra 1970) of the OXTS error model to a drive's accepted innovations.
 
     For each record, over the accepted innovations within +-window_s/2 (the whole drive when fewer than 20):
@@ -220,9 +252,14 @@ def measurement_noise_scales(run: FilterRun, t_rec: np.ndarray, scales: tuple[np
             out.append(current)
             continue
         ti = np.array([i.t for i in inn])
-        cum = {k: np.vstack([np.zeros((1, 3)), np.cumsum(v, axis=0)]) for k, v in (
-            ("y2", np.array([i.y**2 for i in inn])), ("S", np.array([i.S_diag for i in inn])),
-            ("R", np.array([i.R_diag for i in inn])))}
+        cum = {
+            k: np.vstack([np.zeros((1, 3)), np.cumsum(v, axis=0)])
+            for k, v in (
+                ("y2", np.array([i.y**2 for i in inn])),
+                ("S", np.array([i.S_diag for i in inn])),
+                ("R", np.array([i.R_diag for i in inn])),
+            )
+        }
         lo = np.searchsorted(ti, t_rec - 0.5 * window_s, side="left")
         hi = np.searchsorted(ti, t_rec + 0.5 * window_s, side="right")
         few = hi - lo < 20
@@ -235,5 +272,3 @@ def measurement_noise_scales(run: FilterRun, t_rec: np.ndarray, scales: tuple[np
             ratio = np.maximum(m["y2"] - (m["S"] - m["R"]), floor * m["R"]) / m["R"]
         out.append(np.clip(current * ratio, floor, cap))
     return out[0], out[1]
-
-

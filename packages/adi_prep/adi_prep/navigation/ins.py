@@ -45,8 +45,13 @@ class NavState:
 
     def copy(self) -> NavState:
         """An independent copy."""
-        return NavState(float(self.L), float(self.lam), float(self.h), np.array(self.v_ned, dtype=float),
-                        np.array(self.C_b_n, dtype=float))
+        return NavState(
+            float(self.L),
+            float(self.lam),
+            float(self.h),
+            np.array(self.v_ned, dtype=float),
+            np.array(self.C_b_n, dtype=float),
+        )
 
 
 def nav_equations_ned(tau: float, state: NavState, f_ib_b: np.ndarray, w_ib_b: np.ndarray) -> NavState:
@@ -66,8 +71,9 @@ def nav_equations_ned(tau: float, state: NavState, f_ib_b: np.ndarray, w_ib_b: n
     mag = float(np.linalg.norm(alpha))
     R_N_old, R_E_old = radii_of_curvature(L_old)
     w_ie = OMEGA_IE * np.array([math.cos(L_old), 0.0, -math.sin(L_old)])
-    w_en_old = np.array([v_old[1] / (R_E_old + h_old), -v_old[0] / (R_N_old + h_old),
-                         -v_old[1] * math.tan(L_old) / (R_E_old + h_old)])
+    w_en_old = np.array(
+        [v_old[1] / (R_E_old + h_old), -v_old[0] / (R_N_old + h_old), -v_old[1] * math.tan(L_old) / (R_E_old + h_old)]
+    )
     if mag > 1e-8:
         c1 = (1.0 - math.cos(mag)) / mag**2
         c2 = (1.0 - math.sin(mag) / mag) / mag**2
@@ -81,8 +87,9 @@ def nav_equations_ned(tau: float, state: NavState, f_ib_b: np.ndarray, w_ib_b: n
     h = h_old - 0.5 * tau * (v_old[2] + v[2])
     L = L_old + 0.5 * tau * (v_old[0] / (R_N_old + h_old) + v[0] / (R_N_old + h))
     _, R_E_new = radii_of_curvature(L)
-    lam = lam_old + 0.5 * tau * (v_old[1] / ((R_E_old + h_old) * math.cos(L_old))
-                                 + v[1] / ((R_E_new + h) * math.cos(L)))
+    lam = lam_old + 0.5 * tau * (
+        v_old[1] / ((R_E_old + h_old) * math.cos(L_old)) + v[1] / ((R_E_new + h) * math.cos(L))
+    )
     R_N_new, _ = radii_of_curvature(L)
     w_en_new = np.array([v[1] / (R_E_new + h), -v[0] / (R_N_new + h), -v[1] * math.tan(L) / (R_E_new + h)])
     C_new_old = np.eye(3) + s1 * A + c1 * A2
@@ -90,8 +97,9 @@ def nav_equations_ned(tau: float, state: NavState, f_ib_b: np.ndarray, w_ib_b: n
     return NavState(float(L), float(lam), float(h), v, C)
 
 
-def mechanize(state0: NavState, tau: np.ndarray, f_ib_b: np.ndarray, w_ib_b: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def mechanize(
+    state0: NavState, tau: np.ndarray, f_ib_b: np.ndarray, w_ib_b: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Run nav_equations_ned over epochs: returns pos (N+1, 3) = (L, lam, h), v (N+1, 3), C (N+1, 3, 3).
 
     tau (N,) epoch lengths; f_ib_b, w_ib_b (N, 3) epoch-averaged FRD measurements. Unrolled scalar-float
@@ -105,11 +113,19 @@ def mechanize(state0: NavState, tau: np.ndarray, f_ib_b: np.ndarray, w_ib_b: np.
     out[0, :3] = (state0.L, state0.lam, state0.h)
     out[0, 3:6] = v0
     out[0, 6:] = C0
-    y = (float(state0.L), float(state0.lam), float(state0.h), float(v0[0]), float(v0[1]), float(v0[2]),
-         *(float(x) for x in C0))
+    y = (
+        float(state0.L),
+        float(state0.lam),
+        float(state0.h),
+        float(v0[0]),
+        float(v0[1]),
+        float(v0[2]),
+        *(float(x) for x in C0),
+    )
     taus = np.asarray(tau, dtype=float)
-    rows = np.concatenate([taus[:, None], np.asarray(f_ib_b, dtype=float),
-                           np.asarray(w_ib_b, dtype=float) * taus[:, None]], axis=1).tolist()
+    rows = np.concatenate(
+        [taus[:, None], np.asarray(f_ib_b, dtype=float), np.asarray(w_ib_b, dtype=float) * taus[:, None]], axis=1
+    ).tolist()
     res = []
     append = res.append
     for i, r in enumerate(rows, 1):
@@ -208,7 +224,20 @@ def _epoch(y: tuple, r: list) -> tuple:
     b21 = c20 * m01 + c21 * m11 + c22 * m21
     b22 = c20 * m02 + c21 * m12 + c22 * m22
     # (I - [w x]) B: row i of [w x] B = (w x column j)_i
-    return (L1, lam1, h1, vn1, ve1, vd1,
-            b00 - (w1 * b20 - w2 * b10), b01 - (w1 * b21 - w2 * b11), b02 - (w1 * b22 - w2 * b12),
-            b10 - (w2 * b00 - w0 * b20), b11 - (w2 * b01 - w0 * b21), b12 - (w2 * b02 - w0 * b22),
-            b20 - (w0 * b10 - w1 * b00), b21 - (w0 * b11 - w1 * b01), b22 - (w0 * b12 - w1 * b02))
+    return (
+        L1,
+        lam1,
+        h1,
+        vn1,
+        ve1,
+        vd1,
+        b00 - (w1 * b20 - w2 * b10),
+        b01 - (w1 * b21 - w2 * b11),
+        b02 - (w1 * b22 - w2 * b12),
+        b10 - (w2 * b00 - w0 * b20),
+        b11 - (w2 * b01 - w0 * b21),
+        b12 - (w2 * b02 - w0 * b22),
+        b20 - (w0 * b10 - w1 * b00),
+        b21 - (w0 * b11 - w1 * b01),
+        b22 - (w0 * b12 - w1 * b02),
+    )

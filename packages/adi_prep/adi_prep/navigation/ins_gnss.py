@@ -87,14 +87,26 @@ from adi_prep.navigation.gating import (
 from adi_prep.navigation.ins import NavState, mechanize
 from adi_prep.navigation.noise import rotate_body_variances, sampling_variances
 
-__all__ = ["Epochs", "FilterRun", "Innovation", "NavConfig", "NavSolution", "NavigationError", "OxtsStep",
-           "Reconvergence", "clean_epochs", "filter_solution", "run_filter", "smoother_solution",
-           "spline_interval_means"]
+__all__ = [
+    "Epochs",
+    "FilterRun",
+    "Innovation",
+    "NavConfig",
+    "NavSolution",
+    "NavigationError",
+    "OxtsStep",
+    "Reconvergence",
+    "clean_epochs",
+    "filter_solution",
+    "run_filter",
+    "smoother_solution",
+    "spline_interval_means",
+]
 
 
-
-def _apply_correction(pos: np.ndarray, vel: np.ndarray, C: np.ndarray, dx: np.ndarray
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _apply_correction(
+    pos: np.ndarray, vel: np.ndarray, C: np.ndarray, dx: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Correct a nominal solution with an error estimate: p -= dp, v -= dv, C = (I - [dpsi x]) C (reference §3)."""
     p = pos - dx[POS] / position_scale_scalar(float(pos[0]), float(pos[2]))
     v = vel - dx[VEL]
@@ -110,10 +122,9 @@ def _apply_correction(pos: np.ndarray, vel: np.ndarray, C: np.ndarray, dx: np.nd
     return p, v, Rm @ C
 
 
-
-
-def prepare_inputs(t: np.ndarray, rec: np.ndarray, cfg: NavConfig, source: str,
-                   scales: tuple[np.ndarray, np.ndarray] | None = None) -> FilterInputs:
+def prepare_inputs(
+    t: np.ndarray, rec: np.ndarray, cfg: NavConfig, source: str, scales: tuple[np.ndarray, np.ndarray] | None = None
+) -> FilterInputs:
     """Epoch cleaning, IMU averaging, measurements and the measurement epochs (at least aid_interval apart)."""
     f_all, w_all, problems = imu_from_records(rec, source)
     ep = clean_epochs(t, f_all, w_all, cfg.hole_factor, source)
@@ -129,8 +140,9 @@ def prepare_inputs(t: np.ndarray, rec: np.ndarray, cfg: NavConfig, source: str,
     cfg = cfg.for_input(point_samples)
     use_att = cfg.attitude_aiding == "on" or (cfg.attitude_aiding == "auto" and point_samples)
     augmented = cfg.filter_states == "auto"
-    layout = StateLayout(pos_error=augmented and cfg.pos_corr_time_s > 0,
-                         att_error=augmented and use_att and cfg.att_corr_time_s > 0)
+    layout = StateLayout(
+        pos_error=augmented and cfg.pos_corr_time_s > 0, att_error=augmented and use_att and cfg.att_corr_time_s > 0
+    )
     med = float(np.median(tau))
     is_meas = np.zeros(len(ep.t), dtype=bool)
     last_t = -np.inf
@@ -139,10 +151,22 @@ def prepare_inputs(t: np.ndarray, rec: np.ndarray, cfg: NavConfig, source: str,
             is_meas[k] = True
             last_t = ep.t[k]
     interp_step = (ep.record[1:] < 0) | (ep.record[:-1] < 0)
-    return FilterInputs(ep, f_avg, w_avg, point_samples, meas, is_meas, layout, use_att,
-                        np.diff(ep.w_b, axis=0), np.diff(ep.f_b, axis=0), interp_step, cfg,
-                        *(scales if scales is not None else (np.ones((len(rec), 3)), np.ones((len(rec), 3)))),
-                        problems)
+    return FilterInputs(
+        ep,
+        f_avg,
+        w_avg,
+        point_samples,
+        meas,
+        is_meas,
+        layout,
+        use_att,
+        np.diff(ep.w_b, axis=0),
+        np.diff(ep.f_b, axis=0),
+        interp_step,
+        cfg,
+        *(scales if scales is not None else (np.ones((len(rec), 3)), np.ones((len(rec), 3)))),
+        problems,
+    )
 
 
 def initial_covariance(inp: FilterInputs, cfg: NavConfig, r0: int) -> np.ndarray:
@@ -168,9 +192,17 @@ def initial_covariance(inp: FilterInputs, cfg: NavConfig, r0: int) -> np.ndarray
     return P0
 
 
-def segment_noise(inp: FilterInputs, cfg: NavConfig, a: int, b: int, sig_now: float, v_seg: np.ndarray,
-                  c_seg: np.ndarray, scale_pos: np.ndarray, scale_att: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray | None]:
+def segment_noise(
+    inp: FilterInputs,
+    cfg: NavConfig,
+    a: int,
+    b: int,
+    sig_now: float,
+    v_seg: np.ndarray,
+    c_seg: np.ndarray,
+    scale_pos: np.ndarray,
+    scale_att: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray | None]:
     """Diagonal PSDs (nx,) and optional full per-step covariances (b-a, nx, nx) of the IMU sampling error."""
     lay = inp.layout
     psd = [cfg.sensor_psd()]
@@ -182,7 +214,7 @@ def segment_noise(inp: FilterInputs, cfg: NavConfig, a: int, b: int, sig_now: fl
     sampled = np.ones(b - a, dtype=bool) if inp.point_samples else inp.interp_step[a:b]
     if not sampled.any():
         return q_psd, None
-    tau = np.diff(inp.epochs.t[a:b + 1])
+    tau = np.diff(inp.epochs.t[a : b + 1])
     speed = np.hypot(v_seg[:-1, 0], v_seg[:-1, 1])
     q_g, q_a = sampling_variances(cfg.sampling, tau, inp.dw[a:b], inp.df[a:b], speed)
     q_g[~sampled] = 0.0
@@ -196,19 +228,25 @@ def segment_noise(inp: FilterInputs, cfg: NavConfig, a: int, b: int, sig_now: fl
 def _propagate(inp: FilterInputs, cfg: NavConfig, st: PassState, a: int, b: int, out: dict) -> None:
     """Mechanize epochs a..b, build Phi and Q, propagate P (and x where it is not zero); fills the arrays in out."""
     ep, lay = inp.epochs, inp.layout
-    tau = np.diff(ep.t[a:b + 1])
+    tau = np.diff(ep.t[a : b + 1])
     pos, vel, att = out["pos"], out["vel"], out["att"]
     nav = NavState(pos[a, 0], pos[a, 1], pos[a, 2], vel[a], att[a])
     fa = inp.f_avg[a:b] - st.b_hat[:3]
     wa = inp.w_avg[a:b] - st.b_hat[3:]
     p_seg, v_seg, c_seg = mechanize(nav, tau, fa, wa)
-    pos[a + 1:b + 1], vel[a + 1:b + 1], att[a + 1:b + 1] = p_seg[1:], v_seg[1:], c_seg[1:]
-    out["bias"][a + 1:b + 1] = st.b_hat
-    F = error_state_F_segment(p_seg[0, 0], p_seg[0, 2], v_seg[:-1], c_seg[:-1], fa,
-                              tau_meas=cfg.pos_error_corr_time(st.sig_now) if lay.pos_error else None,
-                              tau_att_meas=cfg.att_corr_time_s if lay.att_error else None)
+    pos[a + 1 : b + 1], vel[a + 1 : b + 1], att[a + 1 : b + 1] = p_seg[1:], v_seg[1:], c_seg[1:]
+    out["bias"][a + 1 : b + 1] = st.b_hat
+    F = error_state_F_segment(
+        p_seg[0, 0],
+        p_seg[0, 2],
+        v_seg[:-1],
+        c_seg[:-1],
+        fa,
+        tau_meas=cfg.pos_error_corr_time(st.sig_now) if lay.pos_error else None,
+        tau_att_meas=cfg.att_corr_time_s if lay.att_error else None,
+    )
     if lay.n != F.shape[-1]:  # a layout without e_p (or e_a) selects its blocks from the full F
-        F = F[:, lay.index][:, :, lay.index] if F.shape[-1] == 21 else F[:, :lay.n, :lay.n]
+        F = F[:, lay.index][:, :, lay.index] if F.shape[-1] == 21 else F[:, : lay.n, : lay.n]
     q_psd, q_extra = segment_noise(inp, cfg, a, b, st.sig_now, v_seg, c_seg, st.scale_pos, st.scale_att)
     Phi, Q = discretize(F, tau, q_psd, q_extra)
     out["Phi"][a:b] = Phi
@@ -230,14 +268,22 @@ def _propagate(inp: FilterInputs, cfg: NavConfig, st: PassState, a: int, b: int,
     if nav_zero and st.x.any():
         ext = slice(DIM_NAV, lay.n)  # the measurement-error states: diagonal Gauss-Markov blocks
         gm = st.x[ext] * np.cumprod(Phi[:, ext, ext].diagonal(axis1=1, axis2=2), axis=0)
-        out["x_prior"][a + 1:b + 1, ext] = gm
-        out["x_post"][a + 1:b + 1, ext] = gm
+        out["x_prior"][a + 1 : b + 1, ext] = gm
+        out["x_post"][a + 1 : b + 1, ext] = gm
         st.x = out["x_post"][b].copy()
     st.P = P.copy()
 
 
-def _update_and_feedback(inp: FilterInputs, cfg: NavConfig, st: PassState, groups: list[MeasurementGroup],
-                         infos: list[Innovation], k: int, kf, out: dict) -> None:
+def _update_and_feedback(
+    inp: FilterInputs,
+    cfg: NavConfig,
+    st: PassState,
+    groups: list[MeasurementGroup],
+    infos: list[Innovation],
+    k: int,
+    kf,
+    out: dict,
+) -> None:
     """One joint Kalman update with the accepted groups, then the closed-loop feedback of the navigation states."""
     used = [g for g, i in zip(groups, infos, strict=True) if i.accepted]
     if not used:
@@ -286,8 +332,9 @@ def run_filter(t: np.ndarray, rec: np.ndarray, cfg: NavConfig | None = None, sou
     return run
 
 
-def _forward_pass(t: np.ndarray, rec: np.ndarray, cfg: NavConfig, source: str,
-                  scales: tuple[np.ndarray, np.ndarray] | None = None) -> FilterRun:
+def _forward_pass(
+    t: np.ndarray, rec: np.ndarray, cfg: NavConfig, source: str, scales: tuple[np.ndarray, np.ndarray] | None = None
+) -> FilterRun:
     """One forward pass of the filter with a fixed configuration and per-record noise factors."""
     inp = prepare_inputs(t, rec, cfg, source, scales)
     cfg = inp.config
@@ -297,25 +344,48 @@ def _forward_pass(t: np.ndarray, rec: np.ndarray, cfg: NavConfig, source: str,
     first = rec[r0]
     init = [first[k] for k in ("lat", "lon", "alt", "roll", "pitch", "yaw", "vn", "ve", "vu")]
     if not np.all(np.isfinite(np.asarray(init, dtype=float))):
-        raise NavigationError(f"{source}: record {r0} (the first) has a non-finite position, attitude or velocity: "
-                              "cannot initialise the INS")
-    out = {"pos": np.empty((M, 3)), "vel": np.empty((M, 3)), "att": np.empty((M, 3, 3)), "bias": np.zeros((M, 6)),
-           "x_post": np.zeros((M, nx)), "x_prior": np.zeros((M, nx)), "P_post": np.empty((M, nx, nx)),
-           "corrections": np.zeros((M, nx)), "Phi": np.empty((M - 1, nx, nx)), "Q": np.empty((M - 1, nx, nx)),
-           "upd_idx": [], "upd_P": []}
+        raise NavigationError(
+            f"{source}: record {r0} (the first) has a non-finite position, attitude or velocity: "
+            "cannot initialise the INS"
+        )
+    out = {
+        "pos": np.empty((M, 3)),
+        "vel": np.empty((M, 3)),
+        "att": np.empty((M, 3, 3)),
+        "bias": np.zeros((M, 6)),
+        "x_post": np.zeros((M, nx)),
+        "x_prior": np.zeros((M, nx)),
+        "P_post": np.empty((M, nx, nx)),
+        "corrections": np.zeros((M, nx)),
+        "Phi": np.empty((M - 1, nx, nx)),
+        "Q": np.empty((M - 1, nx, nx)),
+        "upd_idx": [],
+        "upd_P": [],
+    }
     out["pos"][0] = meas.pos[r0]
     out["vel"][0] = meas.vel[r0]
     out["att"][0] = C_b_n_from_kitti_euler(float(first["roll"]), float(first["pitch"]), float(first["yaw"]))
     P0 = initial_covariance(inp, cfg, r0)
     out["P_post"][0] = P0
-    st = PassState(np.zeros(nx), P0.copy(), np.zeros(6), float(meas.pos_sigma[r0]), inp.scale_pos[r0].copy(),
-               inp.scale_att[r0].copy(), {}, {})
+    st = PassState(
+        np.zeros(nx),
+        P0.copy(),
+        np.zeros(6),
+        float(meas.pos_sigma[r0]),
+        inp.scale_pos[r0].copy(),
+        inp.scale_att[r0].copy(),
+        {},
+        {},
+    )
     # jump flags in record time order: rank of each kept record, cumulative jump counts per kind
     kept = ep.record[ep.record >= 0]
     rank_of = np.full(len(rec), -1)
     rank_of[kept] = np.arange(len(kept))
-    jumps = {"position": np.cumsum(meas.pos_residual[kept], axis=0),
-             "attitude": np.cumsum(meas.att_residual[kept], axis=0), "t": np.asarray(t, dtype=float)[kept]}
+    jumps = {
+        "position": np.cumsum(meas.pos_residual[kept], axis=0),
+        "attitude": np.cumsum(meas.att_residual[kept], axis=0),
+        "t": np.asarray(t, dtype=float)[kept],
+    }
     st.last_ok = {"position": 0, "attitude": 0}
     gates = {d: float(chi2.ppf(cfg.gate_probability, d)) for d in (3, 6, 9)}
     dt_aid = max(cfg.aid_interval_s, float(np.median(np.diff(ep.t))))
@@ -340,10 +410,29 @@ def _forward_pass(t: np.ndarray, rec: np.ndarray, cfg: NavConfig, source: str,
         _update_and_feedback(inp, cfg, st, groups, new, b, kf, out)
     problems = list(inp.problems)
     summarise_run(problems, infos, steps, reconv, cfg, source)
-    return FilterRun(ep, cfg, lay, out["pos"], out["vel"], out["att"], out["bias"], out["x_post"], out["P_post"],
-                     out["x_prior"], out["Phi"], out["Q"], out["corrections"],
-                     np.asarray(out["upd_idx"], dtype=np.int64), np.asarray(out["upd_P"]).reshape(-1, nx, nx),
-                     infos, problems, source, steps, reconv, (inp.scale_pos, inp.scale_att))
+    return FilterRun(
+        ep,
+        cfg,
+        lay,
+        out["pos"],
+        out["vel"],
+        out["att"],
+        out["bias"],
+        out["x_post"],
+        out["P_post"],
+        out["x_prior"],
+        out["Phi"],
+        out["Q"],
+        out["corrections"],
+        np.asarray(out["upd_idx"], dtype=np.int64),
+        np.asarray(out["upd_P"]).reshape(-1, nx, nx),
+        infos,
+        problems,
+        source,
+        steps,
+        reconv,
+        (inp.scale_pos, inp.scale_att),
+    )
 
 
 def _correct_all(run: FilterRun, dx: np.ndarray, P: np.ndarray) -> NavSolution:
@@ -373,8 +462,7 @@ def smoother_solution(run: FilterRun, cov_epochs: np.ndarray | None = None) -> N
 
     cov_epochs: epochs where the smoothed covariance is needed (NaN elsewhere); default all.
     """
-    xs, Ps = rts_smooth(run.x_post, run.P_post, run.Phi, run.x_prior, run.updates, run.P_prior_updates,
-                        run.corrections, cov_epochs)
+    xs, Ps = rts_smooth(
+        run.x_post, run.P_post, run.Phi, run.x_prior, run.updates, run.P_prior_updates, run.corrections, cov_epochs
+    )
     return _correct_all(run, xs, Ps)
-
-

@@ -40,8 +40,9 @@ class SamplingNoise:
     accel_speed_psd: tuple[float, float, float] = (1.17e-5, 2.57e-5, 6.1e-5)  # m^2/s^3 per (m/s)^2
 
 
-def sampling_variances(model: SamplingNoise, tau: np.ndarray, dw: np.ndarray, df: np.ndarray,
-                       speed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def sampling_variances(
+    model: SamplingNoise, tau: np.ndarray, dw: np.ndarray, df: np.ndarray, speed: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-step gyro (rad^2) and accelerometer ((m/s)^2) sampling-error variances (N, 3), body axes FRD.
 
     tau (N,) step lengths, dw / df (N, 3) change of the sampled angular rate / specific force across each step,
@@ -49,10 +50,12 @@ def sampling_variances(model: SamplingNoise, tau: np.ndarray, dw: np.ndarray, df
     """
     tau = np.asarray(tau, dtype=float)[:, None]
     v2 = np.asarray(speed, dtype=float)[:, None] ** 2
-    q_g = (np.asarray(model.gyro_floor_psd) + np.asarray(model.gyro_speed_psd) * v2) * tau \
-        + np.asarray(model.gyro_change_gain) * (np.asarray(dw) * tau) ** 2
-    q_a = (np.asarray(model.accel_floor_psd) + np.asarray(model.accel_speed_psd) * v2) * tau \
-        + np.asarray(model.accel_change_gain) * (np.asarray(df) * tau) ** 2
+    q_g = (np.asarray(model.gyro_floor_psd) + np.asarray(model.gyro_speed_psd) * v2) * tau + np.asarray(
+        model.gyro_change_gain
+    ) * (np.asarray(dw) * tau) ** 2
+    q_a = (np.asarray(model.accel_floor_psd) + np.asarray(model.accel_speed_psd) * v2) * tau + np.asarray(
+        model.accel_change_gain
+    ) * (np.asarray(df) * tau) ** 2
     return q_g, q_a
 
 
@@ -96,9 +99,16 @@ def sampling_residuals(t: np.ndarray, rec: np.ndarray) -> SamplingResiduals:
     g = np.zeros((len(tau), 3))
     g[:, 2] = somigliana_gravity(np.radians(rec["lat"][:-1]))
     e_a = np.diff(v, axis=0) - (np.einsum("nij,nj->ni", C_mid, fm) + g) * tau[:, None]
-    return SamplingResiduals(e_g, e_a, np.diff(w, axis=0), np.diff(f, axis=0),
-                             np.hypot(rec["vn"], rec["ve"])[:-1].astype(float), tau,
-                             position_velocity_residual(t, rec), np.asarray(rec["pos_accuracy"][1:], dtype=float))
+    return SamplingResiduals(
+        e_g,
+        e_a,
+        np.diff(w, axis=0),
+        np.diff(f, axis=0),
+        np.hypot(rec["vn"], rec["ve"])[:-1].astype(float),
+        tau,
+        position_velocity_residual(t, rec),
+        np.asarray(rec["pos_accuracy"][1:], dtype=float),
+    )
 
 
 def _ml_fit(y: np.ndarray, X: np.ndarray) -> np.ndarray:
@@ -110,7 +120,7 @@ def _ml_fit(y: np.ndarray, X: np.ndarray) -> np.ndarray:
         return float(np.mean(np.log(v) + y / v))
 
     starts = ([-18.0, -2.0, -18.0], [-14.0, -1.0, -16.0], [-10.0, -3.0, -12.0], [-20.0, 0.0, -10.0])
-    best = min((minimize(nll, np.array(s[:X.shape[1]]), method="L-BFGS-B") for s in starts), key=lambda r: r.fun)
+    best = min((minimize(nll, np.array(s[: X.shape[1]]), method="L-BFGS-B") for s in starts), key=lambda r: r.fun)
     return np.exp(best.x)
 
 
@@ -118,8 +128,17 @@ def fit_noise_model(res: SamplingResiduals, jump_m: float = 0.5) -> dict:
     """ML fit of SamplingNoise and of the OXTS position error (T_c, white SD) to pooled residuals."""
     tau = res.tau
     out: dict = {"steps": len(tau)}
-    coef: dict[str, list[float]] = {k: [] for k in ("gyro_floor_psd", "gyro_change_gain", "gyro_speed_psd",
-                                                    "accel_floor_psd", "accel_change_gain", "accel_speed_psd")}
+    coef: dict[str, list[float]] = {
+        k: []
+        for k in (
+            "gyro_floor_psd",
+            "gyro_change_gain",
+            "gyro_speed_psd",
+            "accel_floor_psd",
+            "accel_change_gain",
+            "accel_speed_psd",
+        )
+    }
     for name, e, d in (("gyro", res.gyro, res.dw), ("accel", res.accel, res.df)):
         for ax in range(3):
             X = np.stack([tau, (d[:, ax] * tau) ** 2, res.speed**2 * tau], 1)
@@ -135,6 +154,9 @@ def fit_noise_model(res: SamplingResiduals, jump_m: float = 0.5) -> dict:
         c = _ml_fit(res.pos[ok, ax] ** 2, X)
         t_c.append(float(1.0 / c[0]) if c[0] > 0 else math.inf)  # var = (tau / T_c) pa^2 + 2 sigma_w^2
         white.append(float(math.sqrt(c[1] / 2.0)))
-    out["position"] = {"corr_time_s_per_axis_of_pos_accuracy": t_c, "white_sigma_m": white,
-                       "jumps_left_out": int((~ok).sum())}
+    out["position"] = {
+        "corr_time_s_per_axis_of_pos_accuracy": t_c,
+        "white_sigma_m": white,
+        "jumps_left_out": int((~ok).sum()),
+    }
     return out

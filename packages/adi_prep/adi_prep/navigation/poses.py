@@ -89,8 +89,9 @@ def _matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
     return v * s[..., None]
 
 
-def interpolate_poses(t: np.ndarray, T: np.ndarray, t_query: np.ndarray, max_extrapolation_s: float = 0.0
-                      ) -> np.ndarray:
+def interpolate_poses(
+    t: np.ndarray, T: np.ndarray, t_query: np.ndarray, max_extrapolation_s: float = 0.0
+) -> np.ndarray:
     """Poses (N, 4, 4) at t (increasing) -> poses at t_query: linear translation, geodesic rotation.
 
     Queries up to max_extrapolation_s outside [t[0], t[-1]] are extrapolated with the end interval's constant
@@ -109,8 +110,9 @@ def interpolate_poses(t: np.ndarray, T: np.ndarray, t_query: np.ndarray, max_ext
     return out
 
 
-def relative_velo_transforms(T_world_imu: np.ndarray, T_velo_imu: np.ndarray,
-                             lags: tuple[int, ...] = (1, 2)) -> dict[int, np.ndarray]:
+def relative_velo_transforms(
+    T_world_imu: np.ndarray, T_velo_imu: np.ndarray, lags: tuple[int, ...] = (1, 2)
+) -> dict[int, np.ndarray]:
     """T_velo(t)<-velo(t-k) = T_velo<-imu T_w<-imu(t)^-1 T_w<-imu(t-k) T_velo<-imu^-1 (reference.md §1).
 
     Returns {k: (N, 4, 4)}; entries t < k have no earlier scan and are NaN (so a misuse cannot pass silently).
@@ -165,12 +167,14 @@ _J[5, ATT.start + 2] = -1.0
 def world_poses(sol_pos: np.ndarray, C_b_n: np.ndarray, origin: tuple[float, float, float]) -> np.ndarray:
     """Geodetic (rad, rad, m) positions and C_b^n attitudes -> T_world<-imu (N, 4, 4) for a world origin (deg)."""
     C_enu_flu = orthonormalize(C_enu_flu_from_C_b_n(C_b_n))
-    return T_world_imu_from_geodetic(np.degrees(sol_pos[:, 0]), np.degrees(sol_pos[:, 1]), sol_pos[:, 2],
-                                     C_enu_flu, *origin)
+    return T_world_imu_from_geodetic(
+        np.degrees(sol_pos[:, 0]), np.degrees(sol_pos[:, 1]), sol_pos[:, 2], C_enu_flu, *origin
+    )
 
 
-def oxts_record_poses(rec: np.ndarray, origin: tuple[float, float, float] | None = None
-                      ) -> tuple[np.ndarray, tuple[float, float, float]]:
+def oxts_record_poses(
+    rec: np.ndarray, origin: tuple[float, float, float] | None = None
+) -> tuple[np.ndarray, tuple[float, float, float]]:
     """T_world<-imu straight from OXTS records (their own INS/GNSS solution), exact local ENU frame."""
     if origin is None:
         origin = (float(rec["lat"][0]), float(rec["lon"][0]), float(rec["alt"][0]))
@@ -179,10 +183,17 @@ def oxts_record_poses(rec: np.ndarray, origin: tuple[float, float, float] | None
     return world_poses(pos, C, origin), origin
 
 
-def estimate_scan_poses(t_oxts: np.ndarray, records: np.ndarray, t_scans: np.ndarray, source: str = "smoother",
-                        config: NavConfig | None = None, origin: tuple[float, float, float] | None = None,
-                        scan_records: np.ndarray | None = None, source_name: str = "OXTS",
-                        t0_ns: int = 0) -> PoseResult:
+def estimate_scan_poses(
+    t_oxts: np.ndarray,
+    records: np.ndarray,
+    t_scans: np.ndarray,
+    source: str = "smoother",
+    config: NavConfig | None = None,
+    origin: tuple[float, float, float] | None = None,
+    scan_records: np.ndarray | None = None,
+    source_name: str = "OXTS",
+    t0_ns: int = 0,
+) -> PoseResult:
     """Poses at scan times t_scans (s, same clock as t_oxts) from OXTS records at t_oxts, for one source.
 
     source 'oxts': the OXTS solution itself: scan_records (one synced record per scan) when given, else the
@@ -212,8 +223,13 @@ def estimate_scan_poses(t_oxts: np.ndarray, records: np.ndarray, t_scans: np.nda
     return poses_from_run(run, t_scans, source, origin, t0_ns)
 
 
-def poses_from_run(run: FilterRun, t_scans: np.ndarray, source: str = "smoother",
-                   origin: tuple[float, float, float] | None = None, t0_ns: int = 0) -> PoseResult:
+def poses_from_run(
+    run: FilterRun,
+    t_scans: np.ndarray,
+    source: str = "smoother",
+    origin: tuple[float, float, float] | None = None,
+    t0_ns: int = 0,
+) -> PoseResult:
     """Scan poses from an existing filter run (source 'filter' or 'smoother'), so both share one run."""
     if source not in ("filter", "smoother"):
         raise NavigationError(f"poses_from_run needs source 'filter' or 'smoother', got {source!r}")
@@ -228,8 +244,10 @@ def poses_from_run(run: FilterRun, t_scans: np.ndarray, source: str = "smoother"
     far = (t_scans < t_ep[0] - MAX_EXTRAPOLATION_S) | (t_scans > t_ep[-1] + MAX_EXTRAPOLATION_S)
     if outside.any():
         clamped = f", {int(far.sum())} of them clamped at {MAX_EXTRAPOLATION_S} s" if far.any() else ""
-        problems.append(f"{source_name}: {int(outside.sum())} scans outside the OXTS time span: extrapolated "
-                        f"(constant velocity and rotation rate){clamped}")
+        problems.append(
+            f"{source_name}: {int(outside.sum())} scans outside the OXTS time span: extrapolated "
+            f"(constant velocity and rotation rate){clamped}"
+        )
     if origin is None:
         # the source's own position at the first scan (interpolated / extrapolated like the poses)
         tmp = (float(np.degrees(sol.pos[0, 0])), float(np.degrees(sol.pos[0, 1])), float(sol.pos[0, 2]))
@@ -242,8 +260,9 @@ def poses_from_run(run: FilterRun, t_scans: np.ndarray, source: str = "smoother"
     bias = sol.bias[-1]
     ba = bias[:3] * np.array([1.0, -1.0, -1.0])
     bg = bias[3:] * np.array([1.0, -1.0, -1.0])
-    return PoseResult(T, cov, scan_ns, source, run.config.loop, origin, run.innovations, run.rejected, problems,
-                      ba, bg, sol, run)
+    return PoseResult(
+        T, cov, scan_ns, source, run.config.loop, origin, run.innovations, run.rejected, problems, ba, bg, sol, run
+    )
 
 
 @dataclass
@@ -279,18 +298,34 @@ def drive_inputs(drive, prefer_extract: bool = True, timestamp_fallback: str = "
     if len(scan_ns) != len(synced):
         problems.append(f"{drive.path}: {len(scan_ns)} scan stamps for {len(synced)} synced OXTS records")
     t0 = int(min(series.timestamps_ns.min(), scan_ns.min()))
-    return DriveNavInputs((series.timestamps_ns - t0).astype(np.float64) / 1e9, series.records,
-                          (np.asarray(scan_ns, dtype=np.int64) - t0).astype(np.float64) / 1e9, synced.records, t0,
-                          str(series.source), "100 Hz extract" if series is ext else "10 Hz synced", st.source,
-                          problems)
+    return DriveNavInputs(
+        (series.timestamps_ns - t0).astype(np.float64) / 1e9,
+        series.records,
+        (np.asarray(scan_ns, dtype=np.int64) - t0).astype(np.float64) / 1e9,
+        synced.records,
+        t0,
+        str(series.source),
+        "100 Hz extract" if series is ext else "10 Hz synced",
+        st.source,
+        problems,
+    )
 
 
-def estimate_drive_poses(drive, source: str = "smoother", config: NavConfig | None = None,
-                         prefer_extract: bool = True) -> PoseResult:
+def estimate_drive_poses(
+    drive, source: str = "smoother", config: NavConfig | None = None, prefer_extract: bool = True
+) -> PoseResult:
     """Poses of every scan of a readers.RawDrive (100 Hz extract OXTS when present), problems included."""
     inp = drive_inputs(drive, prefer_extract)
-    res = estimate_scan_poses(inp.t_oxts, inp.records, inp.t_scans, source, config, scan_records=inp.scan_records,
-                              source_name=inp.source_name, t0_ns=inp.t0_ns)
+    res = estimate_scan_poses(
+        inp.t_oxts,
+        inp.records,
+        inp.t_scans,
+        source,
+        config,
+        scan_records=inp.scan_records,
+        source_name=inp.source_name,
+        t0_ns=inp.t0_ns,
+    )
     res.problems = list(inp.problems) + res.problems
     return res
 

@@ -18,12 +18,14 @@ from adi_prep.navigation.frames import C_ecef_enu
 from adi_prep.navigation.poses import PoseResult, relative_pose_errors, rotation_angle, rpe_stats
 
 
-def change_world(T: np.ndarray, origin_from: tuple[float, float, float],
-                 origin_to: tuple[float, float, float]) -> np.ndarray:
+def change_world(
+    T: np.ndarray, origin_from: tuple[float, float, float], origin_to: tuple[float, float, float]
+) -> np.ndarray:
     """Re-express world poses (N, 4, 4) given in the ENU plane at origin_from in the ENU plane at origin_to."""
     e, n, u = pymap3d.geodetic2enu(*origin_from, *origin_to, deg=True)
     R = C_ecef_enu(np.radians(origin_to[0]), np.radians(origin_to[1])).T @ C_ecef_enu(
-        np.radians(origin_from[0]), np.radians(origin_from[1]))
+        np.radians(origin_from[0]), np.radians(origin_from[1])
+    )
     A = np.eye(4)
     A[:3, :3] = R
     A[:3, 3] = (float(e), float(n), float(u))
@@ -143,18 +145,28 @@ def _plots(out: Path, results: dict[str, PoseResult], gt: np.ndarray | None) -> 
     return names
 
 
-def write_pose_report(out: str | Path, results: dict[str, PoseResult], gt_poses: np.ndarray | None = None,
-                      true_biases: tuple[np.ndarray, np.ndarray] | None = None, title: str = "",
-                      inputs: str = "") -> dict:
+def write_pose_report(
+    out: str | Path,
+    results: dict[str, PoseResult],
+    gt_poses: np.ndarray | None = None,
+    true_biases: tuple[np.ndarray, np.ndarray] | None = None,
+    title: str = "",
+    inputs: str = "",
+) -> dict:
     """Write report.md, report.json and the plots into folder out; returns the JSON content."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     data: dict = {"title": title, "inputs": inputs, "sources": {}}
     for name, r in results.items():
-        entry: dict = {"loop": r.loop, "problems": r.problems,
-                       "rejected": [{"t": i.t, "record": i.record, "kind": i.kind, "d2": i.d2,
-                                     "innovation": float(np.linalg.norm(i.y))} for i in r.rejected],
-                       "innovations": innovation_stats(r)}
+        entry: dict = {
+            "loop": r.loop,
+            "problems": r.problems,
+            "rejected": [
+                {"t": i.t, "record": i.record, "kind": i.kind, "d2": i.d2, "innovation": float(np.linalg.norm(i.y))}
+                for i in r.rejected
+            ],
+            "innovations": innovation_stats(r),
+        }
         if r.accel_bias is not None:
             entry["accel_bias"] = r.accel_bias.tolist()
             entry["gyro_bias"] = r.gyro_bias.tolist()
@@ -167,15 +179,21 @@ def write_pose_report(out: str | Path, results: dict[str, PoseResult], gt_poses:
     data["plots"] = _plots(out, results, gt_poses)
     lines = [f"# Pose report {title}", "", f"Input: {inputs}", ""]
     if gt_poses is not None:
-        lines += ["## Relative pose errors against ground truth", "",
-                  "| source | t/t-1 trans RMS cm | p95 cm | rot RMS deg | p95 deg | t/t-2 trans RMS cm | p95 cm "
-                  "| rot RMS deg | p95 deg |", "|---|---|---|---|---|---|---|---|---|"]
+        lines += [
+            "## Relative pose errors against ground truth",
+            "",
+            "| source | t/t-1 trans RMS cm | p95 cm | rot RMS deg | p95 deg | t/t-2 trans RMS cm | p95 cm "
+            "| rot RMS deg | p95 deg |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
         for name, e in data["sources"].items():
             if "rpe" in e:
                 p = e["rpe"]
-                lines.append(f"| {name} | {p['t1_trans_rms_cm']:.3f} | {p['t1_trans_p95_cm']:.3f} | "
-                             f"{p['t1_rot_rms_deg']:.4f} | {p['t1_rot_p95_deg']:.4f} | {p['t2_trans_rms_cm']:.3f} | "
-                             f"{p['t2_trans_p95_cm']:.3f} | {p['t2_rot_rms_deg']:.4f} | {p['t2_rot_p95_deg']:.4f} |")
+                lines.append(
+                    f"| {name} | {p['t1_trans_rms_cm']:.3f} | {p['t1_trans_p95_cm']:.3f} | "
+                    f"{p['t1_rot_rms_deg']:.4f} | {p['t1_rot_p95_deg']:.4f} | {p['t2_trans_rms_cm']:.3f} | "
+                    f"{p['t2_trans_p95_cm']:.3f} | {p['t2_rot_rms_deg']:.4f} | {p['t2_rot_p95_deg']:.4f} |"
+                )
         lines.append("")
     for name, e in data["sources"].items():
         lines += [f"## {name}", ""]
@@ -183,26 +201,34 @@ def write_pose_report(out: str | Path, results: dict[str, PoseResult], gt_poses:
             lines.append(f"loop: {e['loop']}")
         inn = e["innovations"]
         if inn.get("count"):
-            lines.append(f"innovations: {inn['count']} ({inn['accepted']} accepted, {inn['rejected']} rejected); "
-                         f"RMS N/E/U {', '.join(f'{v * 100:.2f}' for v in inn['rms_m'])} cm; normalised RMS "
-                         f"{', '.join(f'{v:.2f}' for v in inn['normalised_rms'])}; mean NIS/dim "
-                         f"{inn['mean_nis_per_dim']:.2f}")
+            lines.append(
+                f"innovations: {inn['count']} ({inn['accepted']} accepted, {inn['rejected']} rejected); "
+                f"RMS N/E/U {', '.join(f'{v * 100:.2f}' for v in inn['rms_m'])} cm; normalised RMS "
+                f"{', '.join(f'{v:.2f}' for v in inn['normalised_rms'])}; mean NIS/dim "
+                f"{inn['mean_nis_per_dim']:.2f}"
+            )
         if "accel_bias" in e:
-            lines.append(f"accel bias estimate (KITTI axes): {np.array2string(np.array(e['accel_bias']), precision=5)}"
-                         " m/s^2")
-            lines.append(f"gyro bias estimate (KITTI axes): {np.array2string(np.array(e['gyro_bias']), precision=7)}"
-                         " rad/s")
+            lines.append(
+                f"accel bias estimate (KITTI axes): {np.array2string(np.array(e['accel_bias']), precision=5)} m/s^2"
+            )
+            lines.append(
+                f"gyro bias estimate (KITTI axes): {np.array2string(np.array(e['gyro_bias']), precision=7)} rad/s"
+            )
         for rj in e["rejected"][:50]:
-            lines.append(f"- rejected measurement at t={rj['t']:.3f} s (record {rj['record']}): "
-                         f"{rj['kind']}, |innovation| {rj['innovation']:.4g}, d2 {rj['d2']:.1f}")
+            lines.append(
+                f"- rejected measurement at t={rj['t']:.3f} s (record {rj['record']}): "
+                f"{rj['kind']}, |innovation| {rj['innovation']:.4g}, d2 {rj['d2']:.1f}"
+            )
         if len(e["rejected"]) > 50:
             lines.append(f"- ... {len(e['rejected']) - 50} more")
         for p in e["problems"]:
             lines.append(f"- problem: {p}")
         lines.append("")
     if true_biases is not None:
-        lines.append(f"true accel bias: {np.array2string(np.asarray(true_biases[0]), precision=5)}; "
-                     f"true gyro bias: {np.array2string(np.asarray(true_biases[1]), precision=7)}")
+        lines.append(
+            f"true accel bias: {np.array2string(np.asarray(true_biases[0]), precision=5)}; "
+            f"true gyro bias: {np.array2string(np.asarray(true_biases[1]), precision=7)}"
+        )
     lines += ["", "Plots: " + ", ".join(data["plots"])]
     (out / "report.md").write_text("\n".join(lines) + "\n")
     (out / "report.json").write_text(json.dumps(data, indent=1, default=float))

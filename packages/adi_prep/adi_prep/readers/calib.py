@@ -54,8 +54,11 @@ def calib_matrix(values: Mapping[str, np.ndarray], key: str, shape: tuple[int, .
         raise KittiFormatError(path, f"missing calibration key '{key}'")
     arr = np.asarray(values[key], dtype=np.float64)
     if arr.size != int(np.prod(shape)):
-        raise KittiFormatError(path, f"key '{key}' has {arr.size} numbers, expected {int(np.prod(shape))} "
-                                     f"for a {'x'.join(map(str, shape))} matrix")
+        raise KittiFormatError(
+            path,
+            f"key '{key}' has {arr.size} numbers, expected {int(np.prod(shape))} "
+            f"for a {'x'.join(map(str, shape))} matrix",
+        )
     return arr.reshape(shape).copy()
 
 
@@ -159,15 +162,17 @@ class RawCalib:
     def T_cam0_velo_unrect(self) -> np.ndarray:
         """4x4 velodyne -> unrectified camera 0 ([R|T] of calib_velo_to_cam.txt)."""
         path = self.source / RAW_CALIB_FILES[1]
-        return rigid_from_rt(calib_matrix(self.velo_to_cam, "R", (3, 3), path),
-                             calib_matrix(self.velo_to_cam, "T", (3,), path))
+        return rigid_from_rt(
+            calib_matrix(self.velo_to_cam, "R", (3, 3), path), calib_matrix(self.velo_to_cam, "T", (3,), path)
+        )
 
     @cached_property
     def T_velo_imu(self) -> np.ndarray:
         """4x4 IMU -> velodyne ([R|T] of calib_imu_to_velo.txt): X_velo = T_velo_imu · X_imu."""
         path = self.source / RAW_CALIB_FILES[2]
-        return rigid_from_rt(calib_matrix(self.imu_to_velo, "R", (3, 3), path),
-                             calib_matrix(self.imu_to_velo, "T", (3,), path))
+        return rigid_from_rt(
+            calib_matrix(self.imu_to_velo, "R", (3, 3), path), calib_matrix(self.imu_to_velo, "T", (3,), path)
+        )
 
     @cached_property
     def T_cam0_velo(self) -> np.ndarray:
@@ -280,8 +285,9 @@ def _baseline(t_a_velo: np.ndarray, t_b_velo: np.ndarray) -> float:
 def load_raw_calib(date_dir: str | Path) -> RawCalib:
     """Read a date folder's calib_cam_to_cam.txt, calib_velo_to_cam.txt and calib_imu_to_velo.txt."""
     date_dir = Path(date_dir)
-    cam = read_calib_file(date_dir / RAW_CALIB_FILES[0],
-                          required=("P_rect_00", "P_rect_01", "P_rect_02", "P_rect_03", "R_rect_00"))
+    cam = read_calib_file(
+        date_dir / RAW_CALIB_FILES[0], required=("P_rect_00", "P_rect_01", "P_rect_02", "P_rect_03", "R_rect_00")
+    )
     velo = read_calib_file(date_dir / RAW_CALIB_FILES[1], required=("R", "T"))
     imu = read_calib_file(date_dir / RAW_CALIB_FILES[2], required=("R", "T"))
     calib = RawCalib(cam_to_cam=cam, velo_to_cam=velo, imu_to_velo=imu, source=date_dir)

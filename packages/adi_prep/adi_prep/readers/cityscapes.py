@@ -116,14 +116,26 @@ class CityscapesCamera:
 
     def scaled(self, sx: float, sy: float) -> CityscapesCamera:
         """The camera of the image resized by (sx, sy), pixel centres at integer coordinates: u' = (u + ½)s − ½."""
-        return CityscapesCamera(baseline=self.baseline, fx=self.fx * sx, fy=self.fy * sy,
-                                u0=(self.u0 + 0.5) * sx - 0.5, v0=(self.v0 + 0.5) * sy - 0.5, x=self.x, y=self.y,
-                                z=self.z, yaw=self.yaw, pitch=self.pitch, roll=self.roll)
+        return CityscapesCamera(
+            baseline=self.baseline,
+            fx=self.fx * sx,
+            fy=self.fy * sy,
+            u0=(self.u0 + 0.5) * sx - 0.5,
+            v0=(self.v0 + 0.5) * sy - 0.5,
+            x=self.x,
+            y=self.y,
+            z=self.z,
+            yaw=self.yaw,
+            pitch=self.pitch,
+            roll=self.roll,
+        )
 
     def to_json(self) -> dict:
         """The camera file's content."""
-        return {"extrinsic": {k: float(getattr(self, k)) for k in EXTRINSIC_KEYS},
-                "intrinsic": {k: float(getattr(self, k)) for k in INTRINSIC_KEYS}}
+        return {
+            "extrinsic": {k: float(getattr(self, k)) for k in EXTRINSIC_KEYS},
+            "intrinsic": {k: float(getattr(self, k)) for k in INTRINSIC_KEYS},
+        }
 
 
 def read_camera_json(path: str | Path) -> CityscapesCamera:
@@ -279,13 +291,16 @@ class CityscapesFrame:
         H, W = rgb.shape[:2]
         disp = self.disparity()
         if disp.shape != (H, W):
-            raise CityscapesFormatError(self.disparity_path, f"disparity is {disp.shape[0]}x{disp.shape[1]}, "
-                                                             f"the image {self.image_path.name} is {H}x{W}")
+            raise CityscapesFormatError(
+                self.disparity_path,
+                f"disparity is {disp.shape[0]}x{disp.shape[1]}, the image {self.image_path.name} is {H}x{W}",
+            )
         ids = self.label_ids()
         if ids is not None and ids.shape != (H, W):
-            raise CityscapesFormatError(self.label_path or self.image_path,
-                                        f"labels are {ids.shape[0]}x{ids.shape[1]}, the image "
-                                        f"{self.image_path.name} is {H}x{W}")
+            raise CityscapesFormatError(
+                self.label_path or self.image_path,
+                f"labels are {ids.shape[0]}x{ids.shape[1]}, the image {self.image_path.name} is {H}x{W}",
+            )
         return {"rgb": rgb, "disparity": disp, "camera": self.camera(), "label_ids": ids}
 
 
@@ -317,19 +332,30 @@ class CityscapesDataset:
                 stem = img.name[: -len(IMAGE_SUFFIX)]
                 m = NAME_RE.match(stem)
                 if m is None or m["city"] != city_dir.name:
-                    raise CityscapesFormatError(img, f"name is not <city>_<seq>_<frame>{IMAGE_SUFFIX} with city "
-                                                     f"'{city_dir.name}'")
+                    raise CityscapesFormatError(
+                        img, f"name is not <city>_<seq>_<frame>{IMAGE_SUFFIX} with city '{city_dir.name}'"
+                    )
                 rel = Path(split) / city_dir.name
-                paths = {"disparity": self.root / "disparity" / rel / f"{stem}_disparity.png",
-                         "camera": self.root / "camera" / rel / f"{stem}_camera.json",
-                         "gtFine": self.root / "gtFine" / rel / f"{stem}_gtFine_labelIds.png"}
+                paths = {
+                    "disparity": self.root / "disparity" / rel / f"{stem}_disparity.png",
+                    "camera": self.root / "camera" / rel / f"{stem}_camera.json",
+                    "gtFine": self.root / "gtFine" / rel / f"{stem}_gtFine_labelIds.png",
+                }
                 for kind in ("disparity", "camera") + (("gtFine",) if use_labels else ()):
                     if not paths[kind].is_file():
                         raise CityscapesMissingError(paths[kind], f"{kind} file of {img.name} not found")
-                frames.append(CityscapesFrame(split=split, city=city_dir.name, seq=int(m["seq"]),
-                                              frame=int(m["frame"]), image_path=img,
-                                              disparity_path=paths["disparity"], camera_path=paths["camera"],
-                                              label_path=paths["gtFine"] if use_labels else None))
+                frames.append(
+                    CityscapesFrame(
+                        split=split,
+                        city=city_dir.name,
+                        seq=int(m["seq"]),
+                        frame=int(m["frame"]),
+                        image_path=img,
+                        disparity_path=paths["disparity"],
+                        camera_path=paths["camera"],
+                        label_path=paths["gtFine"] if use_labels else None,
+                    )
+                )
         if not frames:
             raise CityscapesMissingError(img_root, f"no *{IMAGE_SUFFIX} images under the city folders")
         self.frames = frames
@@ -354,10 +380,12 @@ def cityscapes_paths(root: str | Path, split: str, city: str, seq: int, frame: i
     root = Path(root)
     stem = f"{city}_{seq:06d}_{frame:06d}"
     rel = Path(split) / city
-    return {"image": root / "leftImg8bit" / rel / f"{stem}{IMAGE_SUFFIX}",
-            "disparity": root / "disparity" / rel / f"{stem}_disparity.png",
-            "camera": root / "camera" / rel / f"{stem}_camera.json",
-            "label": root / "gtFine" / rel / f"{stem}_gtFine_labelIds.png"}
+    return {
+        "image": root / "leftImg8bit" / rel / f"{stem}{IMAGE_SUFFIX}",
+        "disparity": root / "disparity" / rel / f"{stem}_disparity.png",
+        "camera": root / "camera" / rel / f"{stem}_camera.json",
+        "label": root / "gtFine" / rel / f"{stem}_gtFine_labelIds.png",
+    }
 
 
 def makedirs_for(paths: dict[str, Path]) -> None:

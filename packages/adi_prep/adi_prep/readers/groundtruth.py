@@ -73,5 +73,11 @@ def load_groundtruth(gt_dir: str | Path) -> GroundTruth:
         values = read_calib_file(biases, required=("accel_bias", "gyro_bias"))
         accel = calib_matrix(values, "accel_bias", (3,), biases)
         gyro = calib_matrix(values, "gyro_bias", (3,), biases)
-    return GroundTruth(root=gt_dir, poses_imu=poses, poses_imu_100hz=poses_100, timestamps_100hz_ns=stamps_100,
-                       accel_bias=accel, gyro_bias=gyro)
+    return GroundTruth(
+        root=gt_dir,
+        poses_imu=poses,
+        poses_imu_100hz=poses_100,
+        timestamps_100hz_ns=stamps_100,
+        accel_bias=accel,
+        gyro_bias=gyro,
+    )

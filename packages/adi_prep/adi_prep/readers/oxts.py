@@ -171,8 +171,11 @@ def check_frame_numbering(ids: list[int], data_dir: str | Path) -> None:
     missing = np.setdiff1d(np.arange(ids[-1] + 1), present)
     shown = ", ".join(str(int(i)) for i in missing[:10])
     more = f", ... ({missing.size - 10} more)" if missing.size > 10 else ""
-    raise KittiFormatError(data_dir, f"gap in the frame numbering: {missing.size} missing frame(s), "
-                                     f"index {shown}{more} (files must be numbered 0..N-1)")
+    raise KittiFormatError(
+        data_dir,
+        f"gap in the frame numbering: {missing.size} missing frame(s), "
+        f"index {shown}{more} (files must be numbered 0..N-1)",
+    )
 
 
 def load_oxts(oxts_dir: str | Path, progress: Callable[[int, int], None] | None = None) -> OxtsSeries:
@@ -231,8 +234,11 @@ def write_oxts_dir(oxts_dir: str | Path, records: np.ndarray, timestamps_ns: np.
     data_dir.mkdir(parents=True, exist_ok=True)
     lines = [format_oxts_line(row) for row in values]  # validate everything before touching the folder
     with os.scandir(data_dir) as entries:  # frames of an earlier, longer series would corrupt this one
-        stale = [e.path for e in entries if (m := _FRAME_NAME_RE.match(e.name)) and m.group(2) == "txt"
-                 and int(m.group(1)) >= len(lines)]
+        stale = [
+            e.path
+            for e in entries
+            if (m := _FRAME_NAME_RE.match(e.name)) and m.group(2) == "txt" and int(m.group(1)) >= len(lines)
+        ]
     for path in stale:
         os.remove(path)
     for i, line in enumerate(lines):

@@ -141,8 +141,9 @@ class RawDrive:
             if self.has_data(sensor):
                 n = len(self.sensor_frame_ids(sensor))
                 if stamps.size != n:
-                    raise KittiFormatError(path, f"{stamps.size} timestamp lines but {n} data files in "
-                                                 f"{self.data_dir(sensor)}")
+                    raise KittiFormatError(
+                        path, f"{stamps.size} timestamp lines but {n} data files in {self.data_dir(sensor)}"
+                    )
             self._stamps[sensor] = stamps
         return self._stamps[sensor]
 
@@ -248,8 +249,9 @@ class RawDrive:
                 if not self.has_data(sensor) and synced and n_frames >= 0 and stamps.size != n_frames:
                     out.append(f"{path}: {stamps.size} timestamp lines but the drive has {n_frames} frames")
         if synced and len(set(counts.values())) > 1:
-            out.append(f"{self.path}: sensors have different frame counts: "
-                       + ", ".join(f"{s} {n}" for s, n in counts.items()))
+            out.append(
+                f"{self.path}: sensors have different frame counts: " + ", ".join(f"{s} {n}" for s, n in counts.items())
+            )
         if "velodyne" in counts:
             out.extend(self._scan_size_problems())
         if (self.path / "oxts").is_dir():
@@ -267,8 +269,9 @@ class RawDrive:
             out.append(str(exc))
             gt = None
         if gt is not None and n_frames >= 0 and gt.poses_imu.shape[0] != n_frames:
-            out.append(f"{gt.root / 'poses_imu.txt'}: {gt.poses_imu.shape[0]} poses but the drive has "
-                       f"{n_frames} frames")
+            out.append(
+                f"{gt.root / 'poses_imu.txt'}: {gt.poses_imu.shape[0]} poses but the drive has {n_frames} frames"
+            )
         try:
             extract = self.extract_oxts()
         except (KittiFormatError, FileNotFoundError) as exc:
@@ -288,5 +291,7 @@ class RawDrive:
             return []
         bad.sort()
         shown = ", ".join(bad[:5]) + (f", ... ({len(bad) - 5} more)" if len(bad) > 5 else "")
-        return [f"{self.data_dir('velodyne')}: {len(bad)} scan(s) whose size is not a multiple of "
-                f"{POINT_BYTES} bytes: {shown}"]
+        return [
+            f"{self.data_dir('velodyne')}: {len(bad)} scan(s) whose size is not a multiple of "
+            f"{POINT_BYTES} bytes: {shown}"
+        ]

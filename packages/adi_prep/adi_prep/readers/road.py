@@ -99,8 +99,10 @@ class RoadFrame:
     @property
     def velodyne_candidates(self) -> tuple[Path, Path]:
         """Where the scan is looked for: inside data_road, then in data_road_velodyne beside it."""
-        return (self.split_dir / "velodyne" / f"{self.name}.bin",
-                self.root.parent / "data_road_velodyne" / self.split / "velodyne" / f"{self.name}.bin")
+        return (
+            self.split_dir / "velodyne" / f"{self.name}.bin",
+            self.root.parent / "data_road_velodyne" / self.split / "velodyne" / f"{self.name}.bin",
+        )
 
     @property
     def velodyne_path(self) -> Path | None:
@@ -208,8 +210,11 @@ class RoadDataset:
             idx = sorted(f.index for f in self._frames if f.category == cat)
             if idx and idx[-1] != len(idx) - 1:
                 missing = sorted(set(range(idx[-1] + 1)) - set(idx))
-                out.append(f"{self.split_dir / 'image_2'}: gap in the {cat} numbering, missing index "
-                           + ", ".join(str(i) for i in missing[:10]) + (" ..." if len(missing) > 10 else ""))
+                out.append(
+                    f"{self.split_dir / 'image_2'}: gap in the {cat} numbering, missing index "
+                    + ", ".join(str(i) for i in missing[:10])
+                    + (" ..." if len(missing) > 10 else "")
+                )
         names = {f.name for f in self._frames}
         no_gt = []
         for frame in self._frames:
@@ -226,8 +231,11 @@ class RoadDataset:
             if vel is not None and vel.stat().st_size % POINT_BYTES:
                 out.append(f"{vel}: size {vel.stat().st_size} bytes is not a multiple of {POINT_BYTES}")
         if no_gt:
-            out.append(f"{self.split_dir / 'gt_image_2'}: no road ground truth for {len(no_gt)} frame(s): "
-                       + ", ".join(no_gt[:10]) + (" ..." if len(no_gt) > 10 else ""))
+            out.append(
+                f"{self.split_dir / 'gt_image_2'}: no road ground truth for {len(no_gt)} frame(s): "
+                + ", ".join(no_gt[:10])
+                + (" ..." if len(no_gt) > 10 else "")
+            )
         gt_dir = self.split_dir / "gt_image_2"
         if gt_dir.is_dir():
             for path in sorted(gt_dir.glob("*_road_*.png")):
@@ -249,8 +257,11 @@ def read_road_mapping(path: str | Path) -> dict[tuple[str, str], tuple[str, int]
         fields = content.split()
         where = f"line {lineno}"
         if len(fields) != 4:
-            raise KittiFormatError(path, f"{where}: expected '<split> <frame_name> <raw_drive_rel_path> "
-                                         f"<frame_index>', found {len(fields)} fields")
+            raise KittiFormatError(
+                path,
+                f"{where}: expected '<split> <frame_name> <raw_drive_rel_path> "
+                f"<frame_index>', found {len(fields)} fields",
+            )
         split, name, rel, index = fields
         if split not in SPLITS:
             raise KittiFormatError(path, f"{where}: split must be training or testing, got {split!r}")
@@ -272,8 +283,10 @@ RoadMapping = Mapping[tuple[str, str], tuple[str, int]]
 def write_road_mapping(path: str | Path, entries: RoadMapping | Iterable[tuple[str, str, str, int]]) -> None:
     """Write a road-to-raw mapping file (a header comment, then one line per frame, sorted)."""
     items: list[tuple[str, str, str, int]] = (
-        [(s, n, r, i) for (s, n), (r, i) in entries.items()] if isinstance(entries, Mapping)
-        else [(str(e[0]), str(e[1]), str(e[2]), int(e[3])) for e in entries])
+        [(s, n, r, i) for (s, n), (r, i) in entries.items()]
+        if isinstance(entries, Mapping)
+        else [(str(e[0]), str(e[1]), str(e[2]), int(e[3])) for e in entries]
+    )
     lines = ["# road frame -> raw drive: <split> <frame_name> <raw_drive_path_relative_to_raw_root> <frame_index>"]
     seen = set()
     for split, name, rel, index in sorted(items):
@@ -281,8 +294,9 @@ def write_road_mapping(path: str | Path, entries: RoadMapping | Iterable[tuple[s
             raise ValueError(f"bad road frame {split!r} {name!r}")
         rel = str(PurePosixPath(rel))
         if any(c.isspace() for c in rel) or "#" in rel or PurePosixPath(rel).is_absolute() or ".." in rel.split("/"):
-            raise ValueError(f"raw drive path must be relative, inside the raw root, without whitespace or '#': "
-                             f"{rel!r}")
+            raise ValueError(
+                f"raw drive path must be relative, inside the raw root, without whitespace or '#': {rel!r}"
+            )
         if int(index) < 0 or int(index) != index:
             raise ValueError(f"frame index must be a non-negative integer: {index!r}")
         if (split, name) in seen:

@@ -144,8 +144,9 @@ def ncc(a: np.ndarray, b: np.ndarray) -> float:
     return float(min(1.0, max(-1.0, float(np.dot(x, y)) / den)))
 
 
-def compare_scans(road: np.ndarray, raw: np.ndarray, cfg: MatchConfig,
-                  road_tree: Callable[[], Any] | None = None) -> tuple[str, str]:
+def compare_scans(
+    road: np.ndarray, raw: np.ndarray, cfg: MatchConfig, road_tree: Callable[[], Any] | None = None
+) -> tuple[str, str]:
     """(SCAN_CLOSE or SCAN_DIFFERS, detail) for two (M, 4) scans: the same points in file order within
     scan_tol_m, else the share of sampled raw points whose nearest road point is within scan_tol_m
     (``road_tree()`` returns a cKDTree over road[:, :3], so that a caller can build it once per road frame)."""
@@ -192,8 +193,11 @@ def discover_raw_dates(raw_root: str | Path) -> tuple[list[RawDate], list[str]]:
     if not raw_root.is_dir():
         raise KittiMissingError(raw_root, "raw root folder not found")
     if (raw_root / RAW_CALIB_FILES[0]).is_file():
-        raise KittiFormatError(raw_root, "this is a date folder (it holds calib_cam_to_cam.txt); pass the folder "
-                                         "above it as the raw root, as for `adi-prep road --raw-root`")
+        raise KittiFormatError(
+            raw_root,
+            "this is a date folder (it holds calib_cam_to_cam.txt); pass the folder "
+            "above it as the raw root, as for `adi-prep road --raw-root`",
+        )
     dates: list[RawDate] = []
     problems: list[str] = []
     for date_dir in sorted(p for p in raw_root.iterdir() if p.is_dir()):
@@ -210,8 +214,7 @@ def discover_raw_dates(raw_root: str | Path) -> tuple[list[RawDate], list[str]]:
             size: tuple[int, int] | None = calib.image_size(2)
         except KittiFormatError:
             size = None
-        dates.append(RawDate(date_dir.name, date_dir, calib.P_rect_20, calib.T_cam0_velo_unrect[:3, :4], size,
-                             drives))
+        dates.append(RawDate(date_dir.name, date_dir, calib.P_rect_20, calib.T_cam0_velo_unrect[:3, :4], size, drives))
     return dates, problems
 
 
@@ -274,8 +277,9 @@ def load_index_cache(path: str | Path) -> tuple[IndexCache, str | None]:
                 return IndexCache(), f"{path}: index cache of another version, rebuilt"
             cache = IndexCache()
             thumbs = z["img_thumb"].astype(np.float32)
-            for p, s, m, hw, t in zip(z["img_path"], z["img_size"], z["img_mtime"], z["img_shape"], thumbs,
-                                      strict=True):
+            for p, s, m, hw, t in zip(
+                z["img_path"], z["img_size"], z["img_mtime"], z["img_shape"], thumbs, strict=True
+            ):
                 cache.images[(str(p), int(s), int(m))] = (int(hw[0]), int(hw[1]), t)
             for p, s, m, h in zip(z["scan_path"], z["scan_size"], z["scan_mtime"], z["scan_hash"], strict=True):
                 cache.scans[(str(p), int(s), int(m))] = str(h)
@@ -291,7 +295,8 @@ def save_index_cache(path: str | Path, cache: IndexCache) -> None:
     scan_keys = list(cache.scans)
     n_thumb = THUMB_SHAPE[0] * THUMB_SHAPE[1]
     arrays: dict[str, Any] = {
-        "version": np.array(INDEX_VERSION), "thumb_shape": np.array(THUMB_SHAPE),
+        "version": np.array(INDEX_VERSION),
+        "thumb_shape": np.array(THUMB_SHAPE),
         "img_path": np.array([k[0] for k in img_keys], dtype=str),
         "img_size": np.array([k[1] for k in img_keys], dtype=np.int64),
         "img_mtime": np.array([k[2] for k in img_keys], dtype=np.int64),
@@ -334,8 +339,13 @@ def worker_pool(workers: int) -> AbstractContextManager[Any]:
 Workers = Any  # an int (1: in this process; more: a pool for this call) or a pool from worker_pool()
 
 
-def parallel_map(fn: Callable[[Any], Any], items: Sequence[Any], workers: Workers = 1,
-                 update: Callable[[int], None] | None = None, chunksize: int = 8) -> list[Any]:
+def parallel_map(
+    fn: Callable[[Any], Any],
+    items: Sequence[Any],
+    workers: Workers = 1,
+    update: Callable[[int], None] | None = None,
+    chunksize: int = 8,
+) -> list[Any]:
     """[fn(x) for x in items] in order, in this process or over a worker pool (``workers``); ``update(1)`` per
     item; an exception in a worker is raised here."""
     update = update or (lambda n: None)
@@ -399,9 +409,14 @@ class IndexStats:
     problems: tuple[str, ...]
 
 
-def build_raw_index(images: Sequence[FileEntry], scans: Sequence[FileEntry], road_scan_sizes: Iterable[int],
-                    cache: IndexCache, workers: Workers = 1,
-                    progress: ProgressFactory = _null_progress) -> tuple[RawIndex, IndexStats]:
+def build_raw_index(
+    images: Sequence[FileEntry],
+    scans: Sequence[FileEntry],
+    road_scan_sizes: Iterable[int],
+    cache: IndexCache,
+    workers: Workers = 1,
+    progress: ProgressFactory = _null_progress,
+) -> tuple[RawIndex, IndexStats]:
     """Fingerprint the raw images and hash the raw scans of a road scan's byte size, reusing ``cache`` (updated
     in place with what was computed)."""
     problems: list[str] = []
@@ -417,8 +432,11 @@ def build_raw_index(images: Sequence[FileEntry], scans: Sequence[FileEntry], roa
             cache.images[_key(e)] = (r[0], r[1], r[2].astype(np.float16).astype(np.float32))
     rows = [e for e in images if _key(e) in cache.images]
     n_thumb = THUMB_SHAPE[0] * THUMB_SHAPE[1]
-    thumbs = (np.stack([cache.images[_key(e)][2] for e in rows]).astype(np.float32) if rows
-              else np.zeros((0, n_thumb), np.float32))
+    thumbs = (
+        np.stack([cache.images[_key(e)][2] for e in rows]).astype(np.float32)
+        if rows
+        else np.zeros((0, n_thumb), np.float32)
+    )
     sizes = set(int(s) for s in road_scan_sizes)
     want = [e for e in scans if e.size in sizes]
     todo_s = [e for e in want if _key(e) not in cache.scans]
@@ -436,12 +454,23 @@ def build_raw_index(images: Sequence[FileEntry], scans: Sequence[FileEntry], roa
             scan_hashes[(e.drive, e.frame)] = cache.scans[_key(e)]
             by_size[e.size].append((e.drive, e.frame))
     index = RawIndex(
-        drives=np.array([e.drive for e in rows], dtype=str), frames=np.array([e.frame for e in rows], np.int64),
+        drives=np.array([e.drive for e in rows], dtype=str),
+        frames=np.array([e.frame for e in rows], np.int64),
         paths=np.array([e.path for e in rows], dtype=str),
-        shapes=np.array([cache.images[_key(e)][:2] for e in rows], np.int32).reshape(-1, 2), thumbs=thumbs,
-        scans={(e.drive, e.frame): e for e in scans}, scan_hashes=scan_hashes, scans_by_size=dict(by_size))
-    stats = IndexStats(images=len(images), images_cached=len(images) - len(todo), scans=len(scans),
-                       scans_hashed=len(want), scans_hash_cached=len(want) - len(todo_s), problems=tuple(problems))
+        shapes=np.array([cache.images[_key(e)][:2] for e in rows], np.int32).reshape(-1, 2),
+        thumbs=thumbs,
+        scans={(e.drive, e.frame): e for e in scans},
+        scan_hashes=scan_hashes,
+        scans_by_size=dict(by_size),
+    )
+    stats = IndexStats(
+        images=len(images),
+        images_cached=len(images) - len(todo),
+        scans=len(scans),
+        scans_hashed=len(want),
+        scans_hash_cached=len(want) - len(todo_s),
+        problems=tuple(problems),
+    )
     return index, stats
 
 
@@ -486,8 +515,12 @@ def road_scan_path(frame: RoadFrame, velodyne_root: str | Path | None = None) ->
     return frame.velodyne_path
 
 
-def probe_road_frames(frames: Sequence[RoadFrame], velodyne_root: str | Path | None = None, workers: Workers = 1,
-                      progress: ProgressFactory = _null_progress) -> list[RoadProbe]:
+def probe_road_frames(
+    frames: Sequence[RoadFrame],
+    velodyne_root: str | Path | None = None,
+    workers: Workers = 1,
+    progress: ProgressFactory = _null_progress,
+) -> list[RoadProbe]:
     """Read calibration, fingerprint and scan hash of every road frame; a malformed file raises KittiFormatError,
     a missing calibration file leaves P2 None (the dates are then chosen by image size alone)."""
     # small text files, read here so that a malformed one names itself before any long work
@@ -503,9 +536,20 @@ def probe_road_frames(frames: Sequence[RoadFrame], velodyne_root: str | Path | N
     digest_iter = iter(digests)
     out = []
     for f, calib, sp, (h, w, thumb) in zip(frames, calibs, scan_paths, prints, strict=True):
-        out.append(RoadProbe(f.split, f.name, str(f.image_path), (h, w), thumb, None if sp is None else str(sp),
-                             sp.stat().st_size if sp is not None else -1, next(digest_iter) if sp else "",
-                             None if calib is None else calib.P2, None if calib is None else calib.Tr_velo_to_cam))
+        out.append(
+            RoadProbe(
+                f.split,
+                f.name,
+                str(f.image_path),
+                (h, w),
+                thumb,
+                None if sp is None else str(sp),
+                sp.stat().st_size if sp is not None else -1,
+                next(digest_iter) if sp else "",
+                None if calib is None else calib.P2,
+                None if calib is None else calib.Tr_velo_to_cam,
+            )
+        )
     return out
 
 
@@ -527,16 +571,21 @@ def candidate_dates(probe: RoadProbe, dates: Sequence[RawDate], cfg: MatchConfig
     if probe.P2 is None or probe.Tr_velo_to_cam is None:
         fit = [d.name for d in dates if d.image_size in (None, probe.shape)]
         h, w = probe.shape
-        return fit, ("the frame has no calibration file: dates chosen by image size alone" if fit else
-                     f"the frame has no calibration file and no raw date folder has {h}x{w} images")
+        return fit, (
+            "the frame has no calibration file: dates chosen by image size alone"
+            if fit
+            else f"the frame has no calibration file and no raw date folder has {h}x{w} images"
+        )
     for d in dates:
         if not _close(probe.P2, d.P2, cfg):
             continue
         if not _close(probe.Tr_velo_to_cam, d.Tr_velo_to_cam, cfg):
             why.append(f"{d.name}: P_rect_02 matches but the velodyne -> camera transform differs")
         elif d.image_size is not None and d.image_size != probe.shape:
-            why.append(f"{d.name}: calibration matches but its images are {d.image_size[0]}x{d.image_size[1]}, "
-                       f"the road image is {probe.shape[0]}x{probe.shape[1]}")
+            why.append(
+                f"{d.name}: calibration matches but its images are {d.image_size[0]}x{d.image_size[1]}, "
+                f"the road image is {probe.shape[0]}x{probe.shape[1]}"
+            )
         else:
             fit.append(d.name)
     return fit, "; ".join(why)
@@ -588,8 +637,9 @@ class Candidate:
         return f"{self.drive} {self.frame}"
 
 
-def select_candidates(probes: Sequence[RoadProbe], dates: Sequence[RawDate], index: RawIndex,
-                      cfg: MatchConfig) -> list[VerifyTask]:
+def select_candidates(
+    probes: Sequence[RoadProbe], dates: Sequence[RawDate], index: RawIndex, cfg: MatchConfig
+) -> list[VerifyTask]:
     """For every road frame: the raw frames with its scan's bytes, same-size scans to compare, and the top
     fingerprint matches, among the dates whose calibration fits (one matrix product per group of frames)."""
     row_of = index.row_of()
@@ -601,8 +651,13 @@ def select_candidates(probes: Sequence[RoadProbe], dates: Sequence[RawDate], ind
             groups[(tuple(names), p.shape)].append(i)
     top: dict[int, list[tuple[int, float]]] = {}
     for (group_dates, shape), members in groups.items():
-        rows = np.flatnonzero(np.isin(date_of_row, group_dates) & (index.shapes[:, 0] == shape[0])
-                              & (index.shapes[:, 1] == shape[1])) if len(index.drives) else np.zeros(0, np.int64)
+        rows = (
+            np.flatnonzero(
+                np.isin(date_of_row, group_dates) & (index.shapes[:, 0] == shape[0]) & (index.shapes[:, 1] == shape[1])
+            )
+            if len(index.drives)
+            else np.zeros(0, np.int64)
+        )
         if rows.size == 0:
             continue
         scores = np.stack([probes[i].thumb for i in members]) @ index.thumbs[rows].T  # (frames, rows)
@@ -642,13 +697,30 @@ def select_candidates(probes: Sequence[RoadProbe], dates: Sequence[RawDate], ind
             row = row_of.get((drive, frame))
             scan = index.scans.get((drive, frame))
             is_ident = (drive, frame) in identical
-            cands.append(RawCandidate(drive, frame, None if row is None else str(index.paths[row]),
-                                      None if scan is None else scan.path, is_ident,
-                                      bool(p.scan_path) and scan is not None and not is_ident and not identical, s))
-        reason = "" if cands else (f"no raw image_02 frame of {p.shape[0]}x{p.shape[1]} on disk in the date "
-                                   f"folder(s) searched ({', '.join(names)})")
-        tasks.append(VerifyTask(p.split, p.name, p.image_path, p.scan_path, tuple(cands), cfg, reason,
-                                why if p.P2 is None else ""))
+            cands.append(
+                RawCandidate(
+                    drive,
+                    frame,
+                    None if row is None else str(index.paths[row]),
+                    None if scan is None else scan.path,
+                    is_ident,
+                    bool(p.scan_path) and scan is not None and not is_ident and not identical,
+                    s,
+                )
+            )
+        reason = (
+            ""
+            if cands
+            else (
+                f"no raw image_02 frame of {p.shape[0]}x{p.shape[1]} on disk in the date "
+                f"folder(s) searched ({', '.join(names)})"
+            )
+        )
+        tasks.append(
+            VerifyTask(
+                p.split, p.name, p.image_path, p.scan_path, tuple(cands), cfg, reason, why if p.P2 is None else ""
+            )
+        )
     return tasks
 
 
@@ -661,8 +733,9 @@ def verify(task: VerifyTask) -> tuple[Candidate, ...]:
         return ()
     road_img = read_image(task.image_path)
     road_luma = luma(road_img)
-    road_scan = read_velodyne_bin(task.scan_path) if task.scan_path and any(
-        c.check_scan for c in task.candidates) else None
+    road_scan = (
+        read_velodyne_bin(task.scan_path) if task.scan_path and any(c.check_scan for c in task.candidates) else None
+    )
     trees: list[Any] = []
 
     def road_tree() -> Any:  # built once per road frame, only if some candidate needs it
@@ -683,8 +756,10 @@ def verify(task: VerifyTask) -> tuple[Candidate, ...]:
             except KittiFormatError as exc:
                 scan, detail = SCAN_UNKNOWN, f"raw scan unreadable: {exc}"
         else:
-            scan, detail = SCAN_UNKNOWN, ("no road scan" if not task.scan_path else
-                                          "no raw scan" if c.scan_path is None else "not compared")
+            scan, detail = (
+                SCAN_UNKNOWN,
+                ("no road scan" if not task.scan_path else "no raw scan" if c.scan_path is None else "not compared"),
+            )
         if scan == SCAN_DIFFERS and np.isnan(c.thumb_score):
             continue  # a same-size scan that is another scan, and not an image candidate either
         value, same = float("nan"), False
@@ -737,8 +812,12 @@ def _image_text(c: Candidate) -> str:
 
 
 def _short(c: Candidate) -> str:
-    scan = {SCAN_IDENTICAL: "velodyne identical", SCAN_CLOSE: "velodyne close", SCAN_DIFFERS: "velodyne differs",
-            SCAN_UNKNOWN: ""}[c.scan]
+    scan = {
+        SCAN_IDENTICAL: "velodyne identical",
+        SCAN_CLOSE: "velodyne close",
+        SCAN_DIFFERS: "velodyne differs",
+        SCAN_UNKNOWN: "",
+    }[c.scan]
     return f"{c.label} ({', '.join(x for x in (scan, _image_text(c)) if x)})"
 
 
@@ -752,13 +831,17 @@ def too_close(best: Candidate, other: Candidate, cfg: MatchConfig) -> bool:
     return (1.0 - other.ncc) < cfg.ambiguity_ratio * (1.0 - best.ncc) + cfg.ambiguity_margin
 
 
-def decide(split: str, name: str, candidates: Sequence[Candidate], cfg: MatchConfig, reason: str = "",
-           note: str = "") -> FrameMatch:
+def decide(
+    split: str, name: str, candidates: Sequence[Candidate], cfg: MatchConfig, reason: str = "", note: str = ""
+) -> FrameMatch:
     """The verdict from verified candidates: the best by (scan level, NCC) if it passes and is
     clearly ahead of the runner-up; otherwise ambiguous or unmatched with the reason (``note`` is appended)."""
     m = _decide(split, name, candidates, cfg, reason)
-    return m if not note else FrameMatch(m.split, m.name, m.verdict, m.drive, m.frame, m.score,
-                                         f"{m.evidence}; {note}", m.candidates)
+    return (
+        m
+        if not note
+        else FrameMatch(m.split, m.name, m.verdict, m.drive, m.frame, m.score, f"{m.evidence}; {note}", m.candidates)
+    )
 
 
 def _decide(split: str, name: str, candidates: Sequence[Candidate], cfg: MatchConfig, reason: str) -> FrameMatch:
@@ -768,8 +851,15 @@ def _decide(split: str, name: str, candidates: Sequence[Candidate], cfg: MatchCo
     if not candidates:
         return unmatched(reason or "no raw candidate")
     strong = (SCAN_IDENTICAL, SCAN_CLOSE)
-    accepted = sorted((c for c in candidates if c.scan in strong or (
-        c.scan == SCAN_UNKNOWN and (c.pixels_identical or c.ncc >= cfg.min_score))), key=_rank, reverse=True)
+    accepted = sorted(
+        (
+            c
+            for c in candidates
+            if c.scan in strong or (c.scan == SCAN_UNKNOWN and (c.pixels_identical or c.ncc >= cfg.min_score))
+        ),
+        key=_rank,
+        reverse=True,
+    )
     if not accepted:
         with_img = [c for c in candidates if not np.isnan(c.ncc)]
         if not with_img:
@@ -778,31 +868,52 @@ def _decide(split: str, name: str, candidates: Sequence[Candidate], cfg: MatchCo
         why = [f"NCC {b.ncc:.4f}" + (f" < min score {cfg.min_score:g}" if b.ncc < cfg.min_score else "")]
         if b.scan == SCAN_DIFFERS:
             why.append(f"its velodyne scan differs ({b.scan_detail})")
-        return unmatched(f"best image candidate {b.label} has {' and '.join(why)}; its raw drive is probably not "
-                         "on disk")
+        return unmatched(
+            f"best image candidate {b.label} has {' and '.join(why)}; its raw drive is probably not on disk"
+        )
     best = accepted[0]
     if best.scan in strong and not best.pixels_identical and not np.isnan(best.ncc) and best.ncc < cfg.min_score:
-        return FrameMatch(split, name, AMBIGUOUS, None, None, None,
-                          f"scan and image disagree: {best.label} has {best.scan_detail} but image NCC "
-                          f"{best.ncc:.4f} < min score {cfg.min_score:g}", tuple(accepted))
+        return FrameMatch(
+            split,
+            name,
+            AMBIGUOUS,
+            None,
+            None,
+            None,
+            f"scan and image disagree: {best.label} has {best.scan_detail} but image NCC "
+            f"{best.ncc:.4f} < min score {cfg.min_score:g}",
+            tuple(accepted),
+        )
     # rivals among every candidate the scans do not rule out, also those below min score: a runner-up close to the
     # best makes the best unsafe even when it alone passes
-    rivals = [c for c in sorted(candidates, key=_rank, reverse=True)
-              if c is not best and c.scan != SCAN_DIFFERS and too_close(best, c, cfg)]
+    rivals = [
+        c
+        for c in sorted(candidates, key=_rank, reverse=True)
+        if c is not best and c.scan != SCAN_DIFFERS and too_close(best, c, cfg)
+    ]
     if rivals:
         shown = [best, *rivals][:5]
         more = len(rivals) + 1 - len(shown)
-        return FrameMatch(split, name, AMBIGUOUS, None, None, None,
-                          f"{len(rivals) + 1} candidates too close to tell apart: "
-                          + ", ".join(_short(c) for c in shown) + (f" and {more} more" if more > 0 else ""),
-                          tuple(accepted))
+        return FrameMatch(
+            split,
+            name,
+            AMBIGUOUS,
+            None,
+            None,
+            None,
+            f"{len(rivals) + 1} candidates too close to tell apart: "
+            + ", ".join(_short(c) for c in shown)
+            + (f" and {more} more" if more > 0 else ""),
+            tuple(accepted),
+        )
     parts = [best.scan_detail if best.scan in strong else "", _image_text(best)]
     runner = next((c for c in sorted(candidates, key=_rank, reverse=True) if c is not best), None)
     if runner is not None:
         parts.append(f"runner-up {_short(runner)}")
     score = None if np.isnan(best.ncc) else best.ncc
-    return FrameMatch(split, name, MATCHED, best.drive, best.frame, score, "; ".join(p for p in parts if p),
-                      tuple(accepted))
+    return FrameMatch(
+        split, name, MATCHED, best.drive, best.frame, score, "; ".join(p for p in parts if p), tuple(accepted)
+    )
 
 
 # ---- the whole run --------------------------------------------------------------------------------------------
@@ -823,14 +934,19 @@ class MatchReport:
 
     def entries(self) -> list[tuple[str, str, str, int]]:
         """Mapping entries (split, frame name, drive, frame index) of the matched frames."""
-        return [(m.split, m.name, m.drive, m.frame) for m in self.matches
-                if m.verdict == MATCHED and m.drive is not None and m.frame is not None]
+        return [
+            (m.split, m.name, m.drive, m.frame)
+            for m in self.matches
+            if m.verdict == MATCHED and m.drive is not None and m.frame is not None
+        ]
 
     def summary(self) -> str:
         """'summary: N road frames: a matched, b ambiguous, c unmatched'."""
         c = self.counts()
-        return (f"summary: {len(self.matches)} road frames: {c[MATCHED]} matched, {c[AMBIGUOUS]} ambiguous, "
-                f"{c[UNMATCHED]} unmatched")
+        return (
+            f"summary: {len(self.matches)} road frames: {c[MATCHED]} matched, {c[AMBIGUOUS]} ambiguous, "
+            f"{c[UNMATCHED]} unmatched"
+        )
 
     def shared_sources(self) -> list[str]:
         """Raw frames that more than one road frame was matched to (worth a look)."""
@@ -841,9 +957,15 @@ class MatchReport:
         return [f"{d} {f} is the match of {', '.join(v)}" for (d, f), v in sorted(by.items()) if len(v) > 1]
 
 
-def match_road(road_root: str | Path, raw_root: str | Path, velodyne_root: str | Path | None = None,
-               cfg: MatchConfig = MatchConfig(), workers: int = 1, cache_path: str | Path | None = None,
-               progress: ProgressFactory = _null_progress) -> MatchReport:
+def match_road(
+    road_root: str | Path,
+    raw_root: str | Path,
+    velodyne_root: str | Path | None = None,
+    cfg: MatchConfig = MatchConfig(),
+    workers: int = 1,
+    cache_path: str | Path | None = None,
+    progress: ProgressFactory = _null_progress,
+) -> MatchReport:
     """Find the raw source of every road frame (module doc); bad input raises KittiFormatError naming the file."""
     t0 = time.perf_counter()
     if velodyne_root is not None and not Path(velodyne_root).is_dir():
@@ -854,9 +976,17 @@ def match_road(road_root: str | Path, raw_root: str | Path, velodyne_root: str |
         return _match_road(frames, dates, problems, velodyne_root, cfg, pool, cache_path, progress, t0)
 
 
-def _match_road(frames: list[RoadFrame], dates: list[RawDate], problems: list[str],
-                velodyne_root: str | Path | None, cfg: MatchConfig, workers: Workers, cache_path: str | Path | None,
-                progress: ProgressFactory, t0: float) -> MatchReport:
+def _match_road(
+    frames: list[RoadFrame],
+    dates: list[RawDate],
+    problems: list[str],
+    velodyne_root: str | Path | None,
+    cfg: MatchConfig,
+    workers: Workers,
+    cache_path: str | Path | None,
+    progress: ProgressFactory,
+    t0: float,
+) -> MatchReport:
     timings: dict[str, float] = {}
     probes = probe_road_frames(frames, velodyne_root, workers, progress)
     timings["road_s"] = time.perf_counter() - t0
@@ -867,11 +997,16 @@ def _match_road(frames: list[RoadFrame], dates: list[RawDate], problems: list[st
     timings["list_s"] = time.perf_counter() - t1
     cache, note = load_index_cache(cache_path) if cache_path is not None else (IndexCache(), None)
     t2 = time.perf_counter()
-    index, stats = build_raw_index(images, scans, {p.scan_size for p in probes if p.scan_path}, cache, workers,
-                                   progress)
+    index, stats = build_raw_index(
+        images, scans, {p.scan_size for p in probes if p.scan_path}, cache, workers, progress
+    )
     timings["index_s"] = time.perf_counter() - t2
-    if cache_path is not None and (stats.images_cached < stats.images or stats.scans_hash_cached < stats.scans_hashed
-                                   or note is not None or not Path(cache_path).is_file()):
+    if cache_path is not None and (
+        stats.images_cached < stats.images
+        or stats.scans_hash_cached < stats.scans_hashed
+        or note is not None
+        or not Path(cache_path).is_file()
+    ):
         save_index_cache(cache_path, cache)
     problems += list(stats.problems)
     t3 = time.perf_counter()

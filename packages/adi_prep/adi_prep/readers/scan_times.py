@@ -41,12 +41,14 @@ def _oxts_stamps(drive, n_scans: int, why: str) -> ScanTimes:
     except (KittiFormatError, KittiMissingError) as exc:
         raise KittiFormatError(exc.path, f"{exc.problem}; needed as scan times because {why}") from None
     if ox.size != n_scans:
-        raise KittiFormatError(path, f"{ox.size} OXTS stamps for {n_scans} scans: cannot stand in as scan times "
-                                     f"({why})")
+        raise KittiFormatError(
+            path, f"{ox.size} OXTS stamps for {n_scans} scans: cannot stand in as scan times ({why})"
+        )
     bad = first_non_increasing(ox)
     if bad is not None:
-        raise KittiFormatError(path, f"line {bad + 1}: the stamp repeats or goes back; cannot stand in as scan "
-                                     f"times ({why})")
+        raise KittiFormatError(
+            path, f"line {bad + 1}: the stamp repeats or goes back; cannot stand in as scan times ({why})"
+        )
     return ScanTimes(ox, "oxts", [f"{drive.path}: scan times are the synced OXTS stamps ({why})"])
 
 
@@ -63,8 +65,11 @@ def scan_times(drive, fallback: str = "none") -> ScanTimes:
         bad = first_non_increasing(ns)
         if bad is not None:
             how = "repeats" if ns[bad] == ns[bad - 1] else "goes back"
-            raise KittiFormatError(path, f"line {bad + 1}: the stamp {how} (line {bad}: a repeated, swapped or "
-                                         "edited line; pass --timestamp-fallback oxts to use the OXTS stamps)")
+            raise KittiFormatError(
+                path,
+                f"line {bad + 1}: the stamp {how} (line {bad}: a repeated, swapped or "
+                "edited line; pass --timestamp-fallback oxts to use the OXTS stamps)",
+            )
     except KittiFormatError as exc:
         if fallback != "oxts":
             raise

@@ -28,8 +28,14 @@ def travelled_distance_m(lat_deg: np.ndarray, lon_deg: np.ndarray, alt_m: np.nda
     lat = np.asarray(lat_deg, dtype=np.float64)
     if lat.size < 2:
         return 0.0
-    e, n, u = pymap3d.geodetic2enu(lat, np.asarray(lon_deg, dtype=np.float64), np.asarray(alt_m, dtype=np.float64),
-                                   lat[0], float(lon_deg[0]), float(alt_m[0]))
+    e, n, u = pymap3d.geodetic2enu(
+        lat,
+        np.asarray(lon_deg, dtype=np.float64),
+        np.asarray(alt_m, dtype=np.float64),
+        lat[0],
+        float(lon_deg[0]),
+        float(alt_m[0]),
+    )
     enu = np.stack([np.asarray(e), np.asarray(n), np.asarray(u)], axis=-1)
     return float(np.linalg.norm(np.diff(enu, axis=0), axis=1).sum())
 
@@ -56,15 +62,16 @@ def step_stats(ns: np.ndarray) -> StepStats:
     if ns.size < 2:
         return StepStats(int(ns.size), 0.0, 0.0, 0.0, 0.0)
     dt = np.diff(ns).astype(np.float64) / NS_PER_S
-    return StepStats(int(ns.size), float(ns[-1] - ns[0]) / NS_PER_S, float(dt.mean()), float(dt.min()),
-                     float(dt.max()))
+    return StepStats(int(ns.size), float(ns[-1] - ns[0]) / NS_PER_S, float(dt.mean()), float(dt.min()), float(dt.max()))
 
 
 def _fmt_stats(s: StepStats) -> str:
     if s.count < 2:
         return f"{s.count} stamp(s)"
-    return (f"{s.count} stamps, {s.span_s:.3f} s, {s.rate_hz:.2f} Hz "
-            f"(dt mean {s.mean_dt:.4f} s, min {s.min_dt:.4f} s, max {s.max_dt:.4f} s)")
+    return (
+        f"{s.count} stamps, {s.span_s:.3f} s, {s.rate_hz:.2f} Hz "
+        f"(dt mean {s.mean_dt:.4f} s, min {s.min_dt:.4f} s, max {s.max_dt:.4f} s)"
+    )
 
 
 def describe_raw_drive(drive: RawDrive) -> tuple[str, list[str]]:
@@ -97,8 +104,9 @@ def describe_raw_drive(drive: RawDrive) -> tuple[str, list[str]]:
         lines.append(f"  {SENSORS[sensor][0]:<16} {n_files}; {stamps_text}")
     if span_ns:
         start, end = min(span_ns), max(span_ns)
-        lines.append(f"time span: {format_timestamp(start)} .. {format_timestamp(end)} UTC "
-                     f"({(end - start) / NS_PER_S:.3f} s)")
+        lines.append(
+            f"time span: {format_timestamp(start)} .. {format_timestamp(end)} UTC ({(end - start) / NS_PER_S:.3f} s)"
+        )
     if (drive.path / "oxts").is_dir():
         try:
             rec = drive.oxts.records
@@ -109,8 +117,10 @@ def describe_raw_drive(drive: RawDrive) -> tuple[str, list[str]]:
     try:
         calib = drive.calib
         fx = calib.P_rect(drive.camera)[0, 0]
-        lines.append(f"calibration: {drive.date_dir} (3 files; P_rect_0{drive.camera} fx {fx:.3f}, "
-                     f"colour baseline {calib.b_rgb:.4f} m)")
+        lines.append(
+            f"calibration: {drive.date_dir} (3 files; P_rect_0{drive.camera} fx {fx:.3f}, "
+            f"colour baseline {calib.b_rgb:.4f} m)"
+        )
     except _READ_ERRORS as exc:
         lines.append(f"calibration: not usable ({exc})")
     extract_path = drive.extract_path
@@ -161,8 +171,11 @@ def describe_road_folder(path: str | Path) -> tuple[str, list[str]]:
     """(multi-line summary, problems) of a data_road folder (or one split): frames per split and category, ground truth,
     calibration and velodyne found, problems."""
     path = Path(path)
-    splits = [path.name] if path.name in SPLITS and (path / "image_2").is_dir() else [
-        s for s in SPLITS if (path / s).is_dir()]
+    splits = (
+        [path.name]
+        if path.name in SPLITS and (path / "image_2").is_dir()
+        else [s for s in SPLITS if (path / s).is_dir()]
+    )
     lines = [f"road benchmark folder: {path}"]
     problems: list[str] = []
     for split in splits:
@@ -192,8 +205,9 @@ def describe_date_folder(path: str | Path) -> str:
     """Multi-line summary of a raw date folder: calibration files and its drives (frames, kind)."""
     path = Path(path)
     lines = [f"raw date folder: {path}"]
-    calib_files = [n for n in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt", "calib_imu_to_velo.txt")
-                   if (path / n).is_file()]
+    calib_files = [
+        n for n in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt", "calib_imu_to_velo.txt") if (path / n).is_file()
+    ]
     lines.append(f"calibration files: {', '.join(calib_files) if calib_files else 'none'}")
     drives = list_drives(path)
     lines.append(f"drives: {len(drives)}")
@@ -222,5 +236,16 @@ def describe_raw_root(path: str | Path) -> str:
     return "\n".join(out)
 
 
-__all__ = ["CATEGORIES", "describe_date_folder", "describe_raw_drive", "describe_raw_root", "describe_road_folder",
-           "is_date_folder", "is_raw_drive", "is_raw_root", "is_road_folder", "step_stats", "travelled_distance_m"]
+__all__ = [
+    "CATEGORIES",
+    "describe_date_folder",
+    "describe_raw_drive",
+    "describe_raw_root",
+    "describe_road_folder",
+    "is_date_folder",
+    "is_raw_drive",
+    "is_raw_root",
+    "is_road_folder",
+    "step_stats",
+    "travelled_distance_m",
+]

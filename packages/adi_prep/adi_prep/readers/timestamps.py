@@ -87,18 +87,23 @@ def check_timestamps(ns: np.ndarray, hole_factor: float = 5.0) -> list[str]:
     repeated = np.flatnonzero(dt == 0) + 1
     backwards = np.flatnonzero(dt < 0) + 1
     if repeated.size:
-        problems.append(f"{repeated.size} repeated timestamp(s) (same stamp as the previous line) at index "
-                        f"{_index_list(repeated)}")
+        problems.append(
+            f"{repeated.size} repeated timestamp(s) (same stamp as the previous line) at index {_index_list(repeated)}"
+        )
     if backwards.size:
         worst = int(-dt.min())
-        problems.append(f"{backwards.size} timestamp(s) going backwards at index {_index_list(backwards)} "
-                        f"(largest step back {worst / NS_PER_S:.6f} s)")
+        problems.append(
+            f"{backwards.size} timestamp(s) going backwards at index {_index_list(backwards)} "
+            f"(largest step back {worst / NS_PER_S:.6f} s)"
+        )
     positive = dt[dt > 0]
     if positive.size:
         median = float(np.median(positive))
         holes = np.flatnonzero(dt > hole_factor * median) + 1
         if holes.size:
-            problems.append(f"{holes.size} hole(s) longer than {hole_factor:g} x the median step "
-                            f"({median / NS_PER_S:.6f} s) before index {_index_list(holes)} "
-                            f"(longest {dt.max() / NS_PER_S:.6f} s)")
+            problems.append(
+                f"{holes.size} hole(s) longer than {hole_factor:g} x the median step "
+                f"({median / NS_PER_S:.6f} s) before index {_index_list(holes)} "
+                f"(longest {dt.max() / NS_PER_S:.6f} s)"
+            )
     return problems

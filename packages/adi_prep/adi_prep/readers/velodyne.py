@@ -22,8 +22,11 @@ def read_velodyne_bin(path: str | Path) -> np.ndarray:
     except FileNotFoundError:
         raise KittiMissingError(path, "velodyne scan not found") from None
     if len(raw) % POINT_BYTES:
-        raise KittiFormatError(path, f"size {len(raw)} bytes is not a multiple of {POINT_BYTES} "
-                                     "(4 float32 per point): truncated or not a KITTI scan")
+        raise KittiFormatError(
+            path,
+            f"size {len(raw)} bytes is not a multiple of {POINT_BYTES} "
+            "(4 float32 per point): truncated or not a KITTI scan",
+        )
     points = np.frombuffer(raw, dtype="<f4").reshape(-1, 4).astype(np.float32)
     if not np.isfinite(points).all():
         bad = int((~np.isfinite(points).all(axis=1)).sum())

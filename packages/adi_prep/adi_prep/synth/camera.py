@@ -111,8 +111,14 @@ def camera_windows(cam: CameraModel, T_cam_layout: np.ndarray, boxes: Boxes, nea
     return np.stack([idx, r0[idx], r1[idx], c0[idx], c1[idx]], axis=1)
 
 
-def cast_camera(scene: Scene, cam: CameraModel, T_layout_velo: np.ndarray, boxes: Boxes,
-                max_range: float = 250.0, rows: tuple[int, int] | None = None) -> tuple[Hits, np.ndarray]:
+def cast_camera(
+    scene: Scene,
+    cam: CameraModel,
+    T_layout_velo: np.ndarray,
+    boxes: Boxes,
+    max_range: float = 250.0,
+    rows: tuple[int, int] | None = None,
+) -> tuple[Hits, np.ndarray]:
     """First hits of every pixel ray (row-major) and the layout-frame ray directions (H*W, 3).
 
     ``rows`` = (a, b) casts only image rows a..b-1 (for band-parallel rendering; the result is that band's).
@@ -181,8 +187,15 @@ def shade(scene: Scene, hits: Hits, dirs: np.ndarray, boxes: Boxes, cfg: RenderC
     return rgb
 
 
-def render(scene: Scene, cam: CameraModel, T_layout_velo: np.ndarray, boxes: Boxes, rng: np.random.Generator,
-           cfg: RenderConfig | None = None, pool: Executor | None = None) -> tuple[np.ndarray, np.ndarray, Hits]:
+def render(
+    scene: Scene,
+    cam: CameraModel,
+    T_layout_velo: np.ndarray,
+    boxes: Boxes,
+    rng: np.random.Generator,
+    cfg: RenderConfig | None = None,
+    pool: Executor | None = None,
+) -> tuple[np.ndarray, np.ndarray, Hits]:
     """Image (H, W, 3) uint8 RGB, road mask (H, W) uint8 0/255 and the pixel hits, for one camera pose.
 
     With a thread ``pool`` the lower half of the image (most ground rays) is cast and shaded in a worker while

@@ -66,12 +66,32 @@ from adi_prep.synth.scene import (
 )
 
 #: A real Cityscapes camera at 1024 x 2048 (module doc).
-REAL_CAMERA = CityscapesCamera(baseline=0.209313, fx=2262.52, fy=2265.3017905988554, u0=1096.98, v0=513.137,
-                               x=1.7, y=0.1, z=1.22, yaw=-0.0195, pitch=0.038, roll=0.0)
+REAL_CAMERA = CityscapesCamera(
+    baseline=0.209313,
+    fx=2262.52,
+    fy=2265.3017905988554,
+    u0=1096.98,
+    v0=513.137,
+    x=1.7,
+    y=0.1,
+    z=1.22,
+    yaw=-0.0195,
+    pitch=0.038,
+    roll=0.0,
+)
 REAL_SIZE = (1024, 2048)
 #: gtFine label id of each synthetic material (index = scene.MAT_*); the sky is 23
-MATERIAL_LABEL_IDS = {MAT_ROAD: 7, MAT_MARKING: 7, MAT_CURB: 8, MAT_SIDEWALK: 8, MAT_VERGE: 22, MAT_WALL: 12,
-                      MAT_BUILDING: 11, MAT_POLE: 17, MAT_VEHICLE: 26}
+MATERIAL_LABEL_IDS = {
+    MAT_ROAD: 7,
+    MAT_MARKING: 7,
+    MAT_CURB: 8,
+    MAT_SIDEWALK: 8,
+    MAT_VERGE: 22,
+    MAT_WALL: 12,
+    MAT_BUILDING: 11,
+    MAT_POLE: 17,
+    MAT_VEHICLE: 26,
+}
 SKY_ID, EGO_ID = 23, 1
 ANNOTATED_FRAME = 19  # Cityscapes annotates the 20th frame of each 30-frame snippet
 
@@ -92,8 +112,11 @@ class CitySynthConfig:
 
     def city_names(self) -> dict[str, tuple[str, ...]]:
         """split -> the two city names."""
-        return self.cities or {"train": ("synthaachen", "synthbremen"), "val": ("synthfrankfurt", "synthlindau"),
-                               "test": ("synthberlin", "synthbonn")}
+        return self.cities or {
+            "train": ("synthaachen", "synthbremen"),
+            "val": ("synthfrankfurt", "synthlindau"),
+            "test": ("synthberlin", "synthbonn"),
+        }
 
 
 def image_size(cfg: CitySynthConfig) -> tuple[int, int]:
@@ -120,8 +143,9 @@ def label_ids_from_hits(kind: np.ndarray, material: np.ndarray) -> np.ndarray:
     return ids
 
 
-def synth_cityscapes(out_root: str | Path, cfg: CitySynthConfig | None = None,
-                     progress: Callable[[int], object] | None = None) -> Path:
+def synth_cityscapes(
+    out_root: str | Path, cfg: CitySynthConfig | None = None, progress: Callable[[int], object] | None = None
+) -> Path:
     """Write the synthetic set (module doc); returns ``out_root/cityscapes``."""
     cfg = cfg or CitySynthConfig()
     if cfg.frames < 1 or cfg.stride < 1:
@@ -170,10 +194,10 @@ def synth_cityscapes(out_root: str | Path, cfg: CitySynthConfig | None = None,
                 valid = hit.reshape(H, W).copy()
                 valid[:, :left] = False
                 if ego_rows:
-                    valid[H - ego_rows:] = False
-                    ids[H - ego_rows:] = EGO_ID
+                    valid[H - ego_rows :] = False
+                    ids[H - ego_rows :] = EGO_ID
                     img = img.copy()
-                    img[H - ego_rows:] = (rng.normal(28.0, 2.0, (ego_rows, W, 3))).clip(0, 255).astype(np.uint8)
+                    img[H - ego_rows :] = (rng.normal(28.0, 2.0, (ego_rows, W, 3))).clip(0, 255).astype(np.uint8)
                 noisy = np.where(valid, cam.baseline * cam.fx / np.where(valid, depth, 1.0), 0.0)
                 noisy = noisy + rng.normal(0.0, cfg.disparity_noise_px, noisy.shape) * valid
                 p = np.where(valid & (noisy > 0), np.rint(noisy * 256.0) + 1.0, 0.0)  # p = 256 d + 1

@@ -117,8 +117,10 @@ def calibration_values(cfg: DriveConfig) -> dict[str, dict[str, np.ndarray | str
     """The three calibration files' key -> values, real values with the image keys scaled for 'small'."""
     src = Path(cfg.calib_dir) if cfg.calib_dir else default_calib_dir()
     if not all((src / f).is_file() for f in RAW_CALIB_FILES):
-        raise SynthError(f"{src}: the real calibration files {', '.join(RAW_CALIB_FILES)} are needed "
-                         "(pass --calib-dir with a KITTI date folder holding calib_*.txt)")
+        raise SynthError(
+            f"{src}: the real calibration files {', '.join(RAW_CALIB_FILES)} are needed "
+            "(pass --calib-dir with a KITTI date folder holding calib_*.txt)"
+        )
     load_raw_calib(src)  # validates
     files = {name: read_calib_file(src / name) for name in RAW_CALIB_FILES}
     h, w = image_size(cfg)
@@ -159,8 +161,10 @@ def write_calibration(date_dir: Path, cfg: DriveConfig) -> None:
             want = {k: v for k, v in content.items() if not isinstance(v, str)}
             same = set(have) == set(want) and all(np.allclose(have[k], want[k], rtol=1e-12, atol=0) for k in want)
             if not same:
-                raise SynthError(f"{path}: holds other calibration values than a '{cfg.size}' drive needs "
-                                 "(a date folder holds drives of one image size; use another --out)")
+                raise SynthError(
+                    f"{path}: holds other calibration values than a '{cfg.size}' drive needs "
+                    "(a date folder holds drives of one image size; use another --out)"
+                )
             continue
         tmp = path.with_name(f".{name}.tmp")
         write_calib_file(tmp, content)
@@ -179,10 +183,13 @@ def _layout_length(cfg: DriveConfig, motion_cfg: MotionConfig) -> float:
     return max(300.0, cfg.s_start + motion_cfg.speed.v_max * duration + 140.0)
 
 
-def synth_drive(out_root: str | Path, cfg: DriveConfig,
-                progress: Callable[[int], None] | None = None,
-                frame_hook: Callable[[FrameContext], None] | None = None,
-                timings: dict[str, list[float]] | None = None) -> Path:
+def synth_drive(
+    out_root: str | Path,
+    cfg: DriveConfig,
+    progress: Callable[[int], None] | None = None,
+    frame_hook: Callable[[FrameContext], None] | None = None,
+    timings: dict[str, list[float]] | None = None,
+) -> Path:
     """Write one synthetic drive (module doc) and return the path of its _sync folder.
 
     ``timings``, when given, receives the seconds spent per part: 'setup' (layout, motion, scene) once, and
@@ -277,11 +284,17 @@ def synth_drive(out_root: str | Path, cfg: DriveConfig,
     write_calib_file(gt_dir / "imu_biases.txt", {"accel_bias": motion.accel_bias, "gyro_bias": motion.gyro_bias})
     content_cfg = {k: v for k, v in asdict(cfg).items() if k not in ("threads", "overwrite")}  # not in the bytes
     params = {
-        "generator": "adi_prep.synth", "config": _jsonable(content_cfg), "lidar": asdict(lidar_cfg),
-        "image_size": list(image_size(cfg)), "sun_direction_layout": scene.sun.tolist(),
-        "sun_intensity": scene.sun_intensity, "ambient": scene.ambient,
-        "canopies_s": scene.canopies.tolist(), "asphalt_sidewalk_s": scene.asphalt_sidewalk.tolist(),
-        "materials": dict(enumerate(_material_names())), "world": "local ENU at the first scan's IMU position",
+        "generator": "adi_prep.synth",
+        "config": _jsonable(content_cfg),
+        "lidar": asdict(lidar_cfg),
+        "image_size": list(image_size(cfg)),
+        "sun_direction_layout": scene.sun.tolist(),
+        "sun_intensity": scene.sun_intensity,
+        "ambient": scene.ambient,
+        "canopies_s": scene.canopies.tolist(),
+        "asphalt_sidewalk_s": scene.asphalt_sidewalk.tolist(),
+        "materials": dict(enumerate(_material_names())),
+        "world": "local ENU at the first scan's IMU position",
     }
     (gt_dir / "synth.json").write_text(json.dumps(params, indent=1, sort_keys=True) + "\n")
 

@@ -97,8 +97,13 @@ def lidar_windows(cfg: LidarConfig, T_layout_velo: np.ndarray, boxes: Boxes) -> 
     r1 = np.clip(np.floor((e_top - e_lo) / step_e) + 1, 0, cfg.n_beams).astype(np.int64)
     # Azimuths of the 8 corners in the Velodyne frame, unwrapped around the first corner.
     cxy = boxes.corners_xy()
-    pts = np.concatenate([np.concatenate([cxy, boxes.z0[:, None, None].repeat(4, 1)], axis=-1),
-                          np.concatenate([cxy, boxes.z1[:, None, None].repeat(4, 1)], axis=-1)], axis=1)
+    pts = np.concatenate(
+        [
+            np.concatenate([cxy, boxes.z0[:, None, None].repeat(4, 1)], axis=-1),
+            np.concatenate([cxy, boxes.z1[:, None, None].repeat(4, 1)], axis=-1),
+        ],
+        axis=1,
+    )
     T_velo_layout = np.linalg.inv(T_layout_velo)
     pv = pts @ T_velo_layout[:3, :3].T + T_velo_layout[:3, 3]
     az = np.arctan2(pv[..., 1], pv[..., 0])
@@ -136,8 +141,9 @@ def cast_lidar(scene: Scene, cfg: LidarConfig, T_layout_velo: np.ndarray, boxes:
     return hits, dirs.reshape(-1, 3)
 
 
-def simulate_scan(scene: Scene, cfg: LidarConfig, T_layout_velo: np.ndarray, boxes: Boxes,
-                  rng: np.random.Generator) -> LidarScan:
+def simulate_scan(
+    scene: Scene, cfg: LidarConfig, T_layout_velo: np.ndarray, boxes: Boxes, rng: np.random.Generator
+) -> LidarScan:
     """One scan in the Velodyne frame with range and reflectance noise (module doc for the order and model)."""
     hits, dirs = cast_lidar(scene, cfg, T_layout_velo, boxes)
     nb, na = cfg.n_beams, cfg.n_azimuth

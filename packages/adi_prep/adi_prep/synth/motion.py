@@ -90,8 +90,9 @@ _DEG_PER_H = np.pi / 180.0 / 3600.0
 TACTICAL = ImuGrade("tactical", 3.85e-6, 3.38e-11, 1000e-6 * G0, 10.0 * _DEG_PER_H, 1e-7, 2e-12)
 #: Assumed values for the OXTS RT3003's IMU, better than tactical on every term (loosely after its datasheet:
 #: bias stability of the order of 2 deg/h; these numbers are assumptions, not a specification).
-OXTS_RT3003 = ImuGrade("oxts", (50e-6 * G0) ** 2, (0.01 * np.pi / 180.0 / 60.0) ** 2, 100e-6 * G0,
-                       2.0 * _DEG_PER_H, 1e-9, 1e-14)
+OXTS_RT3003 = ImuGrade(
+    "oxts", (50e-6 * G0) ** 2, (0.01 * np.pi / 180.0 / 60.0) ** 2, 100e-6 * G0, 2.0 * _DEG_PER_H, 1e-9, 1e-14
+)
 PERFECT = ImuGrade("perfect", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 IMU_GRADES: dict[str, ImuGrade] = {g.name: g for g in (TACTICAL, OXTS_RT3003, PERFECT)}
 
@@ -326,10 +327,15 @@ class VehicleTrajectory:
         dist, sd, sdd, sddd = self.ramps.evaluate(t)
         s = self.s_start + dist
         if np.any(s < 0.0) or np.any(s > self.s_max):
-            hint = ("raise MotionConfig.s_start (the first 100 Hz record's IMU covers the step before it)"
-                    if s.min() < 0.0 else "use a longer layout or fewer scans")
-            raise MotionError(f"the drive needs centreline stations {s.min():.1f}..{s.max():.1f} m but the road "
-                              f"spans 0..{self.s_max:.1f} m: {hint}")
+            hint = (
+                "raise MotionConfig.s_start (the first 100 Hz record's IMU covers the step before it)"
+                if s.min() < 0.0
+                else "use a longer layout or fewer scans"
+            )
+            raise MotionError(
+                f"the drive needs centreline stations {s.min():.1f}..{s.max():.1f} m but the road "
+                f"spans 0..{self.s_max:.1f} m: {hint}"
+            )
         c1 = self.centreline(s, 1)
         c2 = self.centreline(s, 2)
         c3 = self.centreline(s, 3)
@@ -370,19 +376,20 @@ class VehicleTrajectory:
         dlever = np.cross(w_s, lever)
         dlever[:, 2] += dsus_dt[2] + vib_dt[3]
         v = c1 * sd[:, None] + self.lane_offset * yaw_sd[:, None] * dleft + np.einsum("kij,kj->ki", R_s, dlever)
-        return {"p": p, "v": v, "R": R, "w_b": w_b, "roll": roll, "pitch": pitch, "yaw": yaw_b, "s": s,
-                "speed": sd}
+        return {"p": p, "v": v, "R": R, "w_b": w_b, "roll": roll, "pitch": pitch, "yaw": yaw_b, "s": s, "speed": sd}
 
 
-def _zyx_body_rates(roll: np.ndarray, pitch: np.ndarray, roll_d: np.ndarray, pitch_d: np.ndarray,
-                    yaw_d: np.ndarray) -> np.ndarray:
+def _zyx_body_rates(
+    roll: np.ndarray, pitch: np.ndarray, roll_d: np.ndarray, pitch_d: np.ndarray, yaw_d: np.ndarray
+) -> np.ndarray:
     """Body rates (K, 3) of R = Rz(yaw) Ry(pitch) Rx(roll) from the Euler rates (ZYX kinematics)."""
     sr, cr, sp, cp = np.sin(roll), np.cos(roll), np.sin(pitch), np.cos(pitch)
     return np.stack([roll_d - yaw_d * sp, pitch_d * cr + yaw_d * cp * sr, -pitch_d * sr + yaw_d * cp * cr], -1)
 
 
-def make_trajectory(layout: RoadLayout, config: MotionConfig, duration_s: float,
-                    rng: np.random.Generator) -> VehicleTrajectory:
+def make_trajectory(
+    layout: RoadLayout, config: MotionConfig, duration_s: float, rng: np.random.Generator
+) -> VehicleTrajectory:
     """The vehicle's smooth true trajectory on ``layout`` (random speed profile and suspension from ``rng``)."""
     pts = np.column_stack([layout.xy, layout.z])
     spline = make_interp_spline(layout.s, pts, k=5)
@@ -401,10 +408,24 @@ def make_trajectory(layout: RoadLayout, config: MotionConfig, duration_s: float,
     v_phase = rng.uniform(0.0, 2.0 * np.pi, size=(4, nv))
     on = 1.0 if sus.enabled else 0.0
     d = -0.5 * layout.config.lane_width if config.lane_offset is None else float(config.lane_offset)
-    return VehicleTrajectory(spline, config.s_start, float(layout.s[-1]), ramps, d, config.imu_height,
-                             amp * on, freq, phase, sus.v_ref, v_amp * on, v_freq, v_phase,
-                             roll_gain=on * np.radians(sus.roll_per_lat_accel_deg),
-                             pitch_gain=on * np.radians(sus.pitch_per_accel_deg), camber=config.camber)
+    return VehicleTrajectory(
+        spline,
+        config.s_start,
+        float(layout.s[-1]),
+        ramps,
+        d,
+        config.imu_height,
+        amp * on,
+        freq,
+        phase,
+        sus.v_ref,
+        v_amp * on,
+        v_freq,
+        v_phase,
+        roll_gain=on * np.radians(sus.roll_per_lat_accel_deg),
+        pitch_gain=on * np.radians(sus.pitch_per_accel_deg),
+        camber=config.camber,
+    )
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -434,8 +455,9 @@ def _rodrigues_coeffs(mag: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return c1, c2
 
 
-def imu_from_trajectory(tau: np.ndarray, L: np.ndarray, h: np.ndarray, v_ned: np.ndarray,
-                        C_b_n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def imu_from_trajectory(
+    tau: np.ndarray, L: np.ndarray, h: np.ndarray, v_ned: np.ndarray, C_b_n: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Epoch-averaged FRD specific force and angular rate (K-1, 3) that carry the NED mechanization along a path.
 
     Inputs at K epochs: latitude L (rad), height h (m), NED velocity, C_b^n (FRD body -> NED); tau (K-1,) the
@@ -504,8 +526,9 @@ def geodetic_truth(traj: VehicleTrajectory, t: np.ndarray, lat0: float, lon0: fl
 # --------------------------------------------------------------------------------------------------------------
 
 
-def gauss_markov(n: int, dt: float, sigma: np.ndarray, tau_s: float, rng: np.random.Generator,
-                 kicks: np.ndarray | None = None) -> np.ndarray:
+def gauss_markov(
+    n: int, dt: float, sigma: np.ndarray, tau_s: float, rng: np.random.Generator, kicks: np.ndarray | None = None
+) -> np.ndarray:
     """(n, D) first-order Gauss-Markov samples on a uniform grid, stationary from the start (exact AR(1)).
 
     x_k = phi x_{k-1} + sigma sqrt(1 - phi^2) w_k, phi = exp(-dt / tau): the exact discretisation of
@@ -527,8 +550,15 @@ def _interp_rows(t: np.ndarray, grid_t: np.ndarray, values: np.ndarray) -> np.nd
     return np.stack([np.interp(t, grid_t, values[:, j]) for j in range(values.shape[1])], -1)
 
 
-def imu_measurements(grade: ImuGrade, f_true: np.ndarray, w_true: np.ndarray, tau: np.ndarray, random_walk: bool,
-                     rng_bias: np.random.Generator, rng_noise: np.random.Generator) -> tuple[np.ndarray, ...]:
+def imu_measurements(
+    grade: ImuGrade,
+    f_true: np.ndarray,
+    w_true: np.ndarray,
+    tau: np.ndarray,
+    random_walk: bool,
+    rng_bias: np.random.Generator,
+    rng_noise: np.random.Generator,
+) -> tuple[np.ndarray, ...]:
     """Truth + bias + white noise per epoch (any body axes): (ba0, bg0, ba (K,3), bg (K,3), accel, gyro).
 
     Turn-on biases ~ N(0, bias_sd^2) per axis; optional random walks with increments of variance psd * tau;
@@ -595,8 +625,14 @@ def outage_drift(ox: OxtsErrorModel, t: np.ndarray, rng: np.random.Generator) ->
     return pos, vel, inside, pos_sd, vel_sd
 
 
-def ins_errors(ox: OxtsErrorModel, t: np.ndarray, rate_hz: float, rng: np.random.Generator,
-               rng_jump: np.random.Generator, rng_outage: np.random.Generator | None = None) -> InsErrors:
+def ins_errors(
+    ox: OxtsErrorModel,
+    t: np.ndarray,
+    rate_hz: float,
+    rng: np.random.Generator,
+    rng_jump: np.random.Generator,
+    rng_outage: np.random.Generator | None = None,
+) -> InsErrors:
     """Gauss-Markov errors and Poisson position jumps on a uniform grid, interpolated to the epochs t (s)."""
     grid_dt = 1.0 / rate_hz
     grid_t = np.arange(t[0] - grid_dt, t[-1] + 2.0 * grid_dt, grid_dt)
@@ -625,8 +661,18 @@ def ins_errors(ox: OxtsErrorModel, t: np.ndarray, rate_hz: float, rng: np.random
     if not ox.enabled:
         d_pos, d_vel = np.zeros_like(d_pos), np.zeros_like(d_vel)
     numsats = np.where(inside, ox.outage_numsats, numsats)
-    return InsErrors(pos_k + d_pos, vel_k + d_vel, att_k, np.interp(t, grid_t, quality[:, 0]), numsats,
-                     grid_t[j_idx], steps, inside, sd_p, sd_v)
+    return InsErrors(
+        pos_k + d_pos,
+        vel_k + d_vel,
+        att_k,
+        np.interp(t, grid_t, quality[:, 0]),
+        numsats,
+        grid_t[j_idx],
+        steps,
+        inside,
+        sd_p,
+        sd_v,
+    )
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -698,8 +744,9 @@ class MotionResult:
         return np.concatenate([[round(first) * 1e-9], np.diff(ns) * 1e-9])
 
 
-def _world_poses(p_layout: np.ndarray, R_layout_body: np.ndarray, R_world_layout: np.ndarray,
-                 p0_layout: np.ndarray) -> np.ndarray:
+def _world_poses(
+    p_layout: np.ndarray, R_layout_body: np.ndarray, R_world_layout: np.ndarray, p0_layout: np.ndarray
+) -> np.ndarray:
     """T_world<-imu from layout-frame positions and attitudes; world = ENU at p0 (rotation R_world_layout)."""
     T = np.zeros((p_layout.shape[0], 4, 4))
     T[:, :3, :3] = R_world_layout @ R_layout_body
@@ -713,8 +760,9 @@ def _world_poses(p_layout: np.ndarray, R_layout_body: np.ndarray, R_world_layout
 # --------------------------------------------------------------------------------------------------------------
 
 
-def _sample_times(n_scans: int, cfg: MotionConfig, rng: np.random.Generator
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _sample_times(
+    n_scans: int, cfg: MotionConfig, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(unique 100 Hz instants ns, record -> unique index, scan instants ns), all int64 ns since the Unix epoch."""
     tm = cfg.timing
     step = NS / cfg.imu_rate_hz
@@ -734,7 +782,7 @@ def _sample_times(n_scans: int, cfg: MotionConfig, rng: np.random.Generator
     for _ in range(rng.poisson(tm.hole_rate_hz * duration)):
         start = int(rng.integers(1, m - 1))
         length = int(rng.integers(tm.hole_len_samples[0], tm.hole_len_samples[1] + 1))
-        keep[start:min(start + length, m - 1)] = False
+        keep[start : min(start + length, m - 1)] = False
     imu_ns = imu_ns[keep]
     record_index = np.arange(imu_ns.shape[0])
     n_rep = rng.poisson(tm.repeat_rate_hz * duration)
@@ -757,8 +805,7 @@ def level_frame(roll: np.ndarray, pitch: np.ndarray, vec_body: np.ndarray) -> np
     return np.einsum("kij,kj->ki", rot_y(pitch) @ rot_x(roll), vec_body)
 
 
-def simulate_motion(layout: RoadLayout, n_scans: int, seed: int,
-                    config: MotionConfig | None = None) -> MotionResult:
+def simulate_motion(layout: RoadLayout, n_scans: int, seed: int, config: MotionConfig | None = None) -> MotionResult:
     """Drive along ``layout`` for ``n_scans`` scans: true poses, IMU truth, 100 Hz and synced OXTS records."""
     cfg = config or MotionConfig()
     if n_scans < 1:
@@ -783,13 +830,15 @@ def simulate_motion(layout: RoadLayout, n_scans: int, seed: int,
 
     # IMU truth per unique epoch (FRD), then KITTI axes
     tau = np.diff(ep_ns) * 1e-9
-    f_b, w_b = imu_from_trajectory(tau, np.radians(truth.lat_deg[:ne]), truth.alt[:ne], truth.v_ned[:ne],
-                                   truth.C_b_n[:ne])
+    f_b, w_b = imu_from_trajectory(
+        tau, np.radians(truth.lat_deg[:ne]), truth.alt[:ne], truth.v_ned[:ne], truth.C_b_n[:ne]
+    )
     f_k, w_k = f_b * np.array([1.0, -1.0, -1.0]), w_b * np.array([1.0, -1.0, -1.0])
     nu = ne - 1
 
-    ba0, bg0, ba, bg, acc_meas, gyr_meas = imu_measurements(grade, f_k, w_k, tau, cfg.bias_random_walk, rng_bias,
-                                                            rng_noise)
+    ba0, bg0, ba, bg, acc_meas, gyr_meas = imu_measurements(
+        grade, f_k, w_k, tau, cfg.bias_random_walk, rng_bias, rng_noise
+    )
     err = ins_errors(cfg.oxts, t_ep[1:], cfg.imu_rate_hz, rng_oxts, rng_jump, rng_outage)
     pos_e, vel_e, att_e, q_u = err.pos_ned, err.vel_ned, err.att, err.quality
     ox = cfg.oxts
@@ -851,16 +900,37 @@ def simulate_motion(layout: RoadLayout, n_scans: int, seed: int,
     oxts_100 = recs[rec]
     lla = np.stack([truth.lat_deg, truth.lon_deg, truth.alt], -1)
     return MotionResult(
-        config=cfg, seed=seed, times_100hz_ns=times_ns, scan_times_ns=scan_ns,
-        T_world_imu_100hz=T_u[rec], T_world_imu_scan=T_scan, T_layout_world=T_layout_world,
-        lat0=float(lat_w), lon0=float(lon_w), alt0=float(alt_w),
-        oxts_100hz=oxts_100, oxts_scan=oxts_100[scan_idx].copy(), scan_oxts_index=scan_idx,
-        accel_bias=ba0, gyro_bias=bg0, accel_bias_100hz=ba[rec], gyro_bias_100hz=bg[rec],
-        true_lla_100hz=lla[sl][rec], true_velocity_ned=truth.v_ned[sl][rec], true_C_b_n_100hz=truth.C_b_n[sl][rec],
-        true_euler_100hz=truth.euler[sl][rec], true_imu_100hz=np.concatenate([f_k, w_k], -1)[rec],
-        oxts_pos_error_ned=pos_e[rec], oxts_vel_error_ned=vel_e[rec], oxts_att_error=att_e[rec],
-        jump_times_ns=np.round(t0 + err.jump_times_s * NS).astype(np.int64), jump_steps_ned=err.jump_steps_ned,
+        config=cfg,
+        seed=seed,
+        times_100hz_ns=times_ns,
+        scan_times_ns=scan_ns,
+        T_world_imu_100hz=T_u[rec],
+        T_world_imu_scan=T_scan,
+        T_layout_world=T_layout_world,
+        lat0=float(lat_w),
+        lon0=float(lon_w),
+        alt0=float(alt_w),
+        oxts_100hz=oxts_100,
+        oxts_scan=oxts_100[scan_idx].copy(),
+        scan_oxts_index=scan_idx,
+        accel_bias=ba0,
+        gyro_bias=bg0,
+        accel_bias_100hz=ba[rec],
+        gyro_bias_100hz=bg[rec],
+        true_lla_100hz=lla[sl][rec],
+        true_velocity_ned=truth.v_ned[sl][rec],
+        true_C_b_n_100hz=truth.C_b_n[sl][rec],
+        true_euler_100hz=truth.euler[sl][rec],
+        true_imu_100hz=np.concatenate([f_k, w_k], -1)[rec],
+        oxts_pos_error_ned=pos_e[rec],
+        oxts_vel_error_ned=vel_e[rec],
+        oxts_att_error=att_e[rec],
+        jump_times_ns=np.round(t0 + err.jump_times_s * NS).astype(np.int64),
+        jump_steps_ned=err.jump_steps_ned,
         oxts_outage_100hz=err.outage[rec],
-        true_scan_lla=lla[ne:], true_scan_velocity_ned=truth.v_ned[ne:],
-        trajectory=traj, R_world_layout=R_world_layout, p0_layout=p0,
+        true_scan_lla=lla[ne:],
+        true_scan_velocity_ned=truth.v_ned[ne:],
+        trajectory=traj,
+        R_world_layout=R_world_layout,
+        p0_layout=p0,
     )

@@ -34,8 +34,9 @@ class Hits:
     d: np.ndarray  # (N,) lateral offset of ground hits (nan otherwise)
 
 
-def cast_boxes(origin: np.ndarray, dirs: np.ndarray, boxes: Boxes, windows: np.ndarray,
-               max_range: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def cast_boxes(
+    origin: np.ndarray, dirs: np.ndarray, boxes: Boxes, windows: np.ndarray, max_range: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nearest box hit per ray of an (R, C, 3) grid: t (inf = none), box index, entered face (0-2 = x, y, z slab).
 
     ``windows`` is (K, 5) int: box index, r0, r1, c0, c1 (a box may have several windows, e.g. across a seam).
@@ -97,8 +98,9 @@ def box_normals(dirs: np.ndarray, boxes: Boxes, idx: np.ndarray, face: np.ndarra
     return n
 
 
-def cast_ground(scene: Scene, origin: np.ndarray, dirs: np.ndarray, t_max: np.ndarray,
-                tol: float = 2e-3, max_iter: int = 40) -> tuple[np.ndarray, np.ndarray]:
+def cast_ground(
+    scene: Scene, origin: np.ndarray, dirs: np.ndarray, t_max: np.ndarray, tol: float = 2e-3, max_iter: int = 40
+) -> tuple[np.ndarray, np.ndarray]:
     """First ground crossing per ray (M, 3) before ``t_max`` (inf = none) and a flag for curb-face hits."""
     m = dirs.shape[0]
     t_hit = np.full(m, np.inf)
@@ -201,8 +203,9 @@ def cast_ground(scene: Scene, origin: np.ndarray, dirs: np.ndarray, t_max: np.nd
     return t_hit, face
 
 
-def cast_grid(scene: Scene, origin: np.ndarray, dirs: np.ndarray, boxes: Boxes, windows: np.ndarray,
-              max_range: float) -> Hits:
+def cast_grid(
+    scene: Scene, origin: np.ndarray, dirs: np.ndarray, boxes: Boxes, windows: np.ndarray, max_range: float
+) -> Hits:
     """First hits of an (R, C, 3) ray grid from ``origin`` against the boxes and the ground (module doc)."""
     origin = np.asarray(origin, dtype=np.float64)
     tb, ib, fb = cast_boxes(origin, dirs, boxes, windows, max_range)
@@ -245,8 +248,9 @@ def cast_grid(scene: Scene, origin: np.ndarray, dirs: np.ndarray, boxes: Boxes, 
     return Hits(t, point, normal, material, kind, box, s, d)
 
 
-def cast_rays_reference(scene: Scene, origin: np.ndarray, dirs: np.ndarray, boxes: Boxes,
-                        max_range: float, step: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+def cast_rays_reference(
+    scene: Scene, origin: np.ndarray, dirs: np.ndarray, boxes: Boxes, max_range: float, step: float = 0.01
+) -> tuple[np.ndarray, np.ndarray]:
     """Slow oracle: march every ray in ``step`` increments; first t where it is inside a box or below the ground.
 
     Returns (t, what) with what = 0 none, 1 ground, 2 box.  Used by the tests only (O(rays x range / step)).
@@ -264,8 +268,12 @@ def cast_rays_reference(scene: Scene, origin: np.ndarray, dirs: np.ndarray, boxe
             c, s = np.cos(boxes.yaw[i]), np.sin(boxes.yaw[i])
             px, py = p[:, 0] - boxes.cx[i], p[:, 1] - boxes.cy[i]
             lx, ly = c * px + s * py, -s * px + c * py
-            inside |= (np.abs(lx) <= boxes.hx[i]) & (np.abs(ly) <= boxes.hy[i]) & (p[:, 2] >= boxes.z0[i]) & (
-                p[:, 2] <= boxes.z1[i])
+            inside |= (
+                (np.abs(lx) <= boxes.hx[i])
+                & (np.abs(ly) <= boxes.hy[i])
+                & (p[:, 2] >= boxes.z0[i])
+                & (p[:, 2] <= boxes.z1[i])
+            )
         first_g = np.argmax(below) if below.any() else None
         first_b = np.argmax(inside) if inside.any() else None
         if first_g is None and first_b is None:

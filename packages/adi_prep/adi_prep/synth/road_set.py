@@ -97,8 +97,7 @@ def road_plane_transform(scene: Scene, T_layout_velo: np.ndarray, T_cam0unrect_v
     return out
 
 
-def synth_road_set(out_root: str | Path, cfg: RoadSetConfig,
-                   progress: Callable[[int], None] | None = None) -> Path:
+def synth_road_set(out_root: str | Path, cfg: RoadSetConfig, progress: Callable[[int], None] | None = None) -> Path:
     """Write the category drives and the data_road folder with its mapping file (module doc); returns data_road."""
     if cfg.first_index < 2:
         raise SynthError(f"first_index must be >= 2 (scans t-1 and t-2 must exist), got {cfg.first_index}")
@@ -125,9 +124,16 @@ def synth_road_set(out_root: str | Path, cfg: RoadSetConfig,
         if cat not in CATEGORY_LAYOUTS:
             raise SynthError(f"unknown road category {cat!r}; choose from {sorted(CATEGORY_LAYOUTS)}")
         n_lanes, marked = CATEGORY_LAYOUTS[cat]
-        dcfg = DriveConfig(frames=n_scans, seed=cfg.seed * 1000 + 101 + ci, size=cfg.size,
-                           drive_number=cfg.base_drive_number + 1 + ci, n_lanes=n_lanes, marked=marked,
-                           overwrite=cfg.overwrite, calib_dir=cfg.calib_dir)
+        dcfg = DriveConfig(
+            frames=n_scans,
+            seed=cfg.seed * 1000 + 101 + ci,
+            size=cfg.size,
+            drive_number=cfg.base_drive_number + 1 + ci,
+            n_lanes=n_lanes,
+            marked=marked,
+            overwrite=cfg.overwrite,
+            calib_dir=cfg.calib_dir,
+        )
         wanted = {cfg.first_index + k * cfg.stride: k for k in range(n_frames)}
         extra: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
@@ -156,14 +162,21 @@ def synth_road_set(out_root: str | Path, cfg: RoadSetConfig,
                 mask = cv2.imread(str(drive / "groundtruth" / "road_mask" / f"{frame}.png"), cv2.IMREAD_UNCHANGED)
                 road = (mask == 255) & valid
                 write_image(sdir / "gt_image_2" / f"{cat}_road_{number:06d}.png", encode_road_gt(road, valid))
-            write_road_calib(sdir / "calib" / f"{name}.txt", {
-                "P0": calib.P_rect_00, "P1": calib.P_rect_10, "P2": calib.P_rect_20, "P3": calib.P_rect_30,
-                "R0_rect": calib.R_rect_00[:3, :3], "Tr_velo_to_cam": calib.T_cam0_velo_unrect[:3, :4],
-                "Tr_imu_to_velo": calib.T_velo_imu[:3, :4], "Tr_cam_to_road": tr_road,
-            })
+            write_road_calib(
+                sdir / "calib" / f"{name}.txt",
+                {
+                    "P0": calib.P_rect_00,
+                    "P1": calib.P_rect_10,
+                    "P2": calib.P_rect_20,
+                    "P3": calib.P_rect_30,
+                    "R0_rect": calib.R_rect_00[:3, :3],
+                    "Tr_velo_to_cam": calib.T_cam0_velo_unrect[:3, :4],
+                    "Tr_imu_to_velo": calib.T_velo_imu[:3, :4],
+                    "Tr_cam_to_road": tr_road,
+                },
+            )
             mapping.append((split, name, rel, index))
     partial.mkdir(parents=True, exist_ok=True)
     write_road_mapping(partial / "road_mapping.txt", mapping)
     partial.rename(road_root)
     return road_root
-

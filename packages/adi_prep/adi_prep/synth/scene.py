@@ -234,7 +234,7 @@ class Scene:
         if cfg.marked:
             half_m = 0.5 * cfg.marking_width
             paint = np.abs(a - (hw - cfg.edge_line_offset)) < half_m  # solid edge lines
-            dashed = (np.mod(s, cfg.dash_length + cfg.dash_gap) < cfg.dash_length)
+            dashed = np.mod(s, cfg.dash_length + cfg.dash_gap) < cfg.dash_length
             for k in range(1, lc.n_lanes):
                 line = -hw + k * lc.lane_width
                 near = np.abs(d - line) < half_m
@@ -276,17 +276,26 @@ class Scene:
         keep = (s > self.layout.s[0] + 3.0) & (s < self.layout.s[-1] - 3.0)
         if not keep.any():
             return Boxes.empty()
-        return vehicle_boxes(self.layout, self, s[keep], m.d[keep], m.length[keep], m.width[keep],
-                             m.height[keep], m.color[keep])
+        return vehicle_boxes(
+            self.layout, self, s[keep], m.d[keep], m.length[keep], m.width[keep], m.height[keep], m.color[keep]
+        )
 
     def boxes_at(self, t: float) -> Boxes:
         """Static boxes plus the moving vehicles at time t."""
         return Boxes.concat([self.static, self.movers_at(t)])
 
 
-def vehicle_boxes(layout: RoadLayout, scene: Scene | None, s: np.ndarray, d: np.ndarray, length: np.ndarray,
-                  width: np.ndarray, height: np.ndarray, color: np.ndarray,
-                  ground_z: np.ndarray | None = None) -> Boxes:
+def vehicle_boxes(
+    layout: RoadLayout,
+    scene: Scene | None,
+    s: np.ndarray,
+    d: np.ndarray,
+    length: np.ndarray,
+    width: np.ndarray,
+    height: np.ndarray,
+    color: np.ndarray,
+    ground_z: np.ndarray | None = None,
+) -> Boxes:
     """A vehicle = a body box (lower 55 %) and a shorter cabin box on top, standing on the ground at (s, d)."""
     p = layout.point(s, d)
     yaw = layout.frame_at(s)["heading"]
@@ -314,8 +323,19 @@ def _max_chord(curvature: float, sagitta: float) -> float:
     return float(np.sqrt(8.0 * sagitta / k)) if k > 1e-6 else 1e9
 
 
-def _place_along(layout: RoadLayout, s_a: float, s_b: float, side: float, d_in: float, depth: float,
-                 z0: float, z1: float, material: int, color: np.ndarray, sagitta: float = 0.1) -> Boxes:
+def _place_along(
+    layout: RoadLayout,
+    s_a: float,
+    s_b: float,
+    side: float,
+    d_in: float,
+    depth: float,
+    z0: float,
+    z1: float,
+    material: int,
+    color: np.ndarray,
+    sagitta: float = 0.1,
+) -> Boxes:
     """Boxes covering [s_a, s_b] on one side from lateral offset d_in outwards, split so they follow the curve."""
     pieces = []
     s = s_a
@@ -339,14 +359,21 @@ def _place_along(layout: RoadLayout, s_a: float, s_b: float, side: float, d_in: 
     # On a slope the base reaches below the lowest end of the piece (no gap under the downhill end).
     z_low = np.minimum(np.minimum(layout.frame_at(a)["z"], layout.frame_at(b)["z"]), zc)
     return Boxes(
-        cx=p[:, 0], cy=p[:, 1], yaw=f["heading"], hx=0.5 * (b - a) + 0.02, hy=np.full(n, 0.5 * depth),
-        z0=z_low + z0, z1=zc + z1, material=np.full(n, material, dtype=np.int64),
+        cx=p[:, 0],
+        cy=p[:, 1],
+        yaw=f["heading"],
+        hx=0.5 * (b - a) + 0.02,
+        hy=np.full(n, 0.5 * depth),
+        z0=z_low + z0,
+        z1=zc + z1,
+        material=np.full(n, material, dtype=np.int64),
         color=np.repeat(np.asarray(color, dtype=np.float32)[None], n, axis=0),
     )
 
 
-def _intervals(rng: np.random.Generator, s_lo: float, s_hi: float, count: int,
-               length: tuple[float, float]) -> np.ndarray:
+def _intervals(
+    rng: np.random.Generator, s_lo: float, s_hi: float, count: int, length: tuple[float, float]
+) -> np.ndarray:
     out = []
     for _ in range(count):
         ln = rng.uniform(*length)
@@ -375,8 +402,9 @@ def _clear_of_path(boxes: Boxes, ego_xy: np.ndarray | None, clearance: float) ->
     return keep
 
 
-def _station_grids(layout: RoadLayout, lo: np.ndarray, res: float, nx: int, ny: int,
-                   corridor: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _station_grids(
+    layout: RoadLayout, lo: np.ndarray, res: float, nx: int, ny: int, corridor: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """s, d and z_c on the grid, as ``layout.station`` computes them, without a nearest-neighbour search.
 
     Every centreline sample is swept across the corridor in res/2 steps; each grid node takes one sample that
@@ -417,8 +445,9 @@ def _station_grids(layout: RoadLayout, lo: np.ndarray, res: float, nx: int, ny: 
     return s, d, np.interp(s, layout.s, layout.z)
 
 
-def build_scene(layout: RoadLayout, seed: int, config: SceneConfig | None = None,
-                ego_xy: np.ndarray | None = None) -> Scene:
+def build_scene(
+    layout: RoadLayout, seed: int, config: SceneConfig | None = None, ego_xy: np.ndarray | None = None
+) -> Scene:
     """Build the street scene around a layout from a seed (same seed, same scene); ``ego_xy`` keeps the path free."""
     cfg = config or SceneConfig()
     lc = layout.config
@@ -450,13 +479,39 @@ def build_scene(layout: RoadLayout, seed: int, config: SceneConfig | None = None
                 setback = rng.uniform(0.3, 4.0)
                 depth = rng.uniform(8.0, 15.0)
                 height = rng.uniform(6.0, 16.0)
-                parts.append(_place_along(layout, s, min(s + ln, s_hi), side, d_front + setback, depth,
-                                          -0.5, height, MAT_BUILDING, col, sagitta=0.3))
+                parts.append(
+                    _place_along(
+                        layout,
+                        s,
+                        min(s + ln, s_hi),
+                        side,
+                        d_front + setback,
+                        depth,
+                        -0.5,
+                        height,
+                        MAT_BUILDING,
+                        col,
+                        sagitta=0.3,
+                    )
+                )
             elif kind < cfg.building_prob + cfg.wall_prob:
                 height = rng.uniform(0.8, 2.5)
                 wcol = np.clip(brick * rng.uniform(0.8, 1.2, size=3), 0, 1)
-                parts.append(_place_along(layout, s, min(s + ln, s_hi), side, d_front + 0.1, 0.3,
-                                          -0.5, height, MAT_WALL, wcol, sagitta=0.05))
+                parts.append(
+                    _place_along(
+                        layout,
+                        s,
+                        min(s + ln, s_hi),
+                        side,
+                        d_front + 0.1,
+                        0.3,
+                        -0.5,
+                        height,
+                        MAT_WALL,
+                        wcol,
+                        sagitta=0.05,
+                    )
+                )
             s += ln + rng.uniform(0.0, 6.0)
     # Poles on the sidewalk next to the curb.
     pole_parts = []
@@ -466,16 +521,43 @@ def build_scene(layout: RoadLayout, seed: int, config: SceneConfig | None = None
             f = layout.frame_at(np.array([s]))
             p = layout.point(np.array([s]), np.array([side * (hw + 0.6)]))
             h = rng.uniform(5.0, 8.0)
-            pole_parts.append(Boxes(p[:, 0], p[:, 1], f["heading"], np.array([0.1]), np.array([0.1]),
-                                    f["z"] - 0.5, f["z"] + h, np.array([MAT_POLE]), ALBEDO[MAT_POLE][None].copy()))
+            pole_parts.append(
+                Boxes(
+                    p[:, 0],
+                    p[:, 1],
+                    f["heading"],
+                    np.array([0.1]),
+                    np.array([0.1]),
+                    f["z"] - 0.5,
+                    f["z"] + h,
+                    np.array([MAT_POLE]),
+                    ALBEDO[MAT_POLE][None].copy(),
+                )
+            )
             s += rng.uniform(*cfg.pole_spacing)
     parts.extend(pole_parts)
     # Parked vehicles on the sidewalk next to the curb; vehicle_boxes needs the ground, so a scene holding only the
     # ground grids is made first and completed below.
-    scene = Scene(layout, cfg, (float(lo[0]), float(lo[1])), res, zc_grid, d_grid, s_grid, Boxes.empty(),
-                  Movers(*[np.zeros(0)] * 6, np.zeros((0, 3))), np.array([0.0, 0.0, 1.0]), 1.0, 0.3,
-                  (0.0, 0.0), 1.0, np.zeros((1, 1), np.uint8), np.zeros((0, 2)), np.zeros((0, 2)),
-                  np.ones((1, 1), np.float32))
+    scene = Scene(
+        layout,
+        cfg,
+        (float(lo[0]), float(lo[1])),
+        res,
+        zc_grid,
+        d_grid,
+        s_grid,
+        Boxes.empty(),
+        Movers(*[np.zeros(0)] * 6, np.zeros((0, 3))),
+        np.array([0.0, 0.0, 1.0]),
+        1.0,
+        0.3,
+        (0.0, 0.0),
+        1.0,
+        np.zeros((1, 1), np.uint8),
+        np.zeros((0, 2)),
+        np.zeros((0, 2)),
+        np.ones((1, 1), np.float32),
+    )
     slots = np.arange(s_lo + 5.0, s_hi - 5.0, 6.5)
     for side in (-1.0, 1.0):
         take = slots[rng.uniform(size=slots.size) < cfg.parked_prob]
@@ -505,11 +587,19 @@ def build_scene(layout: RoadLayout, seed: int, config: SceneConfig | None = None
         s0 = rng.uniform(s_lo, s_hi)
         if any(abs(m[0] - s0) < 15.0 and m[2] == d for m in mov):
             continue
-        mov.append((s0, direction * lane_speed[k], d, rng.uniform(3.8, 4.8), rng.uniform(1.7, 1.9),
-                    rng.uniform(1.4, 1.8)))
+        mov.append(
+            (s0, direction * lane_speed[k], d, rng.uniform(3.8, 4.8), rng.uniform(1.7, 1.9), rng.uniform(1.4, 1.8))
+        )
     mov_a = np.asarray(mov, dtype=np.float64).reshape(-1, 6)
-    movers = Movers(mov_a[:, 0], mov_a[:, 1], mov_a[:, 2], mov_a[:, 3], mov_a[:, 4], mov_a[:, 5],
-                    rng.uniform(0.05, 0.8, (mov_a.shape[0], 3)))
+    movers = Movers(
+        mov_a[:, 0],
+        mov_a[:, 1],
+        mov_a[:, 2],
+        mov_a[:, 3],
+        mov_a[:, 4],
+        mov_a[:, 5],
+        rng.uniform(0.05, 0.8, (mov_a.shape[0], 3)),
+    )
 
     # Lighting.
     elev = np.deg2rad(rng.uniform(*cfg.sun_elevation_deg))

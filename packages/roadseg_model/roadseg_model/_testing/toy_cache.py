@@ -24,8 +24,14 @@ def toy_calib(h: int, w: int, cam_height: float = 1.65) -> dict[str, np.ndarray]
     return {"P2": P2, "R0_rect": np.eye(4), "Tr_velo_to_cam": np.eye(4), "Tr_cam_to_road": tr}
 
 
-def toy_frames(n: int, h: int = 64, w: int = 128, seed: int = 0, categories: Sequence[str] = ("um", "umm", "uu"),
-               with_label: bool = True) -> list[dict]:
+def toy_frames(
+    n: int,
+    h: int = 64,
+    w: int = 128,
+    seed: int = 0,
+    categories: Sequence[str] = ("um", "umm", "uu"),
+    with_label: bool = True,
+) -> list[dict]:
     """``n`` toy frames with rgb, adi, adi_valid, depth, normals, normals_valid, label, frame_id, category, calib."""
     rng = np.random.default_rng(seed)
     calib = toy_calib(h, w)
@@ -58,8 +64,17 @@ def toy_frames(n: int, h: int = 64, w: int = 128, seed: int = 0, categories: Seq
         normals[nv] = (0, -1, 0)
         cat = categories[i % len(categories)] if categories else ""
         fid = f"{cat}_{i:06d}" if cat else f"{i:010d}"
-        fr = {"rgb": rgb, "adi": adi, "adi_valid": valid, "depth": depth, "normals": normals, "normals_valid": nv,
-              "frame_id": fid, "category": cat, "calib": calib}
+        fr = {
+            "rgb": rgb,
+            "adi": adi,
+            "adi_valid": valid,
+            "depth": depth,
+            "normals": normals,
+            "normals_valid": nv,
+            "frame_id": fid,
+            "category": cat,
+            "calib": calib,
+        }
         if with_label:
             label = road.astype(np.uint8)
             label[: horizon // 3] = 255  # not evaluated, like the black part of KITTI ground truth
@@ -75,9 +90,15 @@ def write_cache(path: str | Path, frames: Sequence[dict], complete: bool = True)
     h, w = frames[0]["rgb"].shape[:2]
     str_dt = h5py.string_dtype()
     with h5py.File(path, "w") as f:
+
         def ds(name, shape, dtype):
-            return f.create_dataset(name, (n, *shape), dtype=dtype, chunks=(1, *shape) if shape else None,
-                                    compression="lzf" if shape else None)
+            return f.create_dataset(
+                name,
+                (n, *shape),
+                dtype=dtype,
+                chunks=(1, *shape) if shape else None,
+                compression="lzf" if shape else None,
+            )
 
         ds("rgb", (h, w, 3), np.uint8)[...] = np.stack([fr["rgb"] for fr in frames])
         ds("adi", (h, w, 3), np.float16)[...] = np.stack([fr["adi"] for fr in frames])

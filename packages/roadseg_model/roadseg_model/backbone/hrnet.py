@@ -160,8 +160,13 @@ class HighResolutionModule(nn.Module):
             row = nn.ModuleList()
             for j in range(n):
                 if j > i:  # lower resolution: 1x1 conv + BN, then nearest upsampling x 2^(j-i)
-                    row.append(nn.Sequential(nn.Conv2d(ch[j], ch[i], 1, bias=False), _bn(ch[i]),
-                                             nn.Upsample(scale_factor=2 ** (j - i), mode="nearest")))
+                    row.append(
+                        nn.Sequential(
+                            nn.Conv2d(ch[j], ch[i], 1, bias=False),
+                            _bn(ch[i]),
+                            nn.Upsample(scale_factor=2 ** (j - i), mode="nearest"),
+                        )
+                    )
                 elif j == i:
                     row.append(nn.Identity())
                 else:  # higher resolution: (i-j) stride-2 3x3 convs, the last one without ReLU
@@ -170,8 +175,11 @@ class HighResolutionModule(nn.Module):
                         if k == i - j - 1:
                             convs.append(nn.Sequential(nn.Conv2d(ch[j], ch[i], 3, 2, 1, bias=False), _bn(ch[i])))
                         else:
-                            convs.append(nn.Sequential(nn.Conv2d(ch[j], ch[j], 3, 2, 1, bias=False), _bn(ch[j]),
-                                                       nn.ReLU(inplace=False)))
+                            convs.append(
+                                nn.Sequential(
+                                    nn.Conv2d(ch[j], ch[j], 3, 2, 1, bias=False), _bn(ch[j]), nn.ReLU(inplace=False)
+                                )
+                            )
                     row.append(nn.Sequential(*convs))
             fuse_layers.append(row)
         return fuse_layers
@@ -197,8 +205,9 @@ def _make_transition(pre: tuple[int, ...], cur: tuple[int, ...]) -> nn.ModuleLis
     for i in range(len(cur)):
         if i < len(pre):
             if cur[i] != pre[i]:
-                layers.append(nn.Sequential(nn.Conv2d(pre[i], cur[i], 3, 1, 1, bias=False), _bn(cur[i]),
-                                            nn.ReLU(inplace=True)))
+                layers.append(
+                    nn.Sequential(nn.Conv2d(pre[i], cur[i], 3, 1, 1, bias=False), _bn(cur[i]), nn.ReLU(inplace=True))
+                )
             else:
                 layers.append(nn.Identity())
         else:
@@ -206,8 +215,7 @@ def _make_transition(pre: tuple[int, ...], cur: tuple[int, ...]) -> nn.ModuleLis
             for j in range(i + 1 - len(pre)):
                 cin = pre[-1]
                 cout = cur[i] if j == i - len(pre) else cin
-                convs.append(nn.Sequential(nn.Conv2d(cin, cout, 3, 2, 1, bias=False), _bn(cout),
-                                           nn.ReLU(inplace=True)))
+                convs.append(nn.Sequential(nn.Conv2d(cin, cout, 3, 2, 1, bias=False), _bn(cout), nn.ReLU(inplace=True)))
             layers.append(nn.Sequential(*convs))
     return layers
 
@@ -228,8 +236,13 @@ class HRNet(nn.Module):
         pre: tuple[int, ...] = (spec.stage1_channels * Bottleneck.expansion,)
         for k, stage in ((1, spec.stage2), (2, spec.stage3), (3, spec.stage4)):
             setattr(self, f"transition{k}", _make_transition(pre, stage.num_channels))
-            setattr(self, f"stage{k + 1}", nn.Sequential(
-                *[HighResolutionModule(stage.num_blocks, stage.num_channels) for _ in range(stage.num_modules)]))
+            setattr(
+                self,
+                f"stage{k + 1}",
+                nn.Sequential(
+                    *[HighResolutionModule(stage.num_blocks, stage.num_channels) for _ in range(stage.num_modules)]
+                ),
+            )
             pre = stage.num_channels
         self.out_channels: tuple[int, int, int, int] = spec.widths
         self.strides: tuple[int, int, int, int] = (4, 8, 16, 32)
@@ -239,8 +252,10 @@ class HRNet(nn.Module):
         x = self.relu(self.bn1(self.conv1(x)))
         x = self.relu(self.bn2(self.conv2(x)))
         xs = [self.layer1(x)]
-        pairs = cast("tuple[tuple[nn.ModuleList, nn.Module], ...]", (
-            (self.transition1, self.stage2), (self.transition2, self.stage3), (self.transition3, self.stage4)))
+        pairs = cast(
+            "tuple[tuple[nn.ModuleList, nn.Module], ...]",
+            ((self.transition1, self.stage2), (self.transition2, self.stage3), (self.transition3, self.stage4)),
+        )
         for transition, stage in pairs:
             # a new branch is made from the lowest-resolution output of the previous stage (cls_hrnet forward)
             xs = stage([t(xs[i] if i < len(xs) else xs[-1]) for i, t in enumerate(transition)])
@@ -264,4 +279,3 @@ def build_hrnet(name: str, in_channels: int = 3) -> HRNet:
 def backbone_parameter_count(model: nn.Module) -> int:
     """Number of parameters (not buffers) of a module."""
     return sum(p.numel() for p in model.parameters())
-

@@ -66,9 +66,11 @@ class PretrainedReport:
         """One line per backbone (the file path is ``self.path``), then the first offending keys."""
         lines = []
         for b in self.backbones:
-            lines.append(f"{b.target}: loaded {b.loaded} tensors, ignored {b.head_keys_ignored} classification-head"
-                         f" keys, {len(b.missing)} missing, {len(b.unexpected)} unexpected,"
-                         f" {len(b.shape_mismatch)} with another shape")
+            lines.append(
+                f"{b.target}: loaded {b.loaded} tensors, ignored {b.head_keys_ignored} classification-head"
+                f" keys, {len(b.missing)} missing, {len(b.unexpected)} unexpected,"
+                f" {len(b.shape_mismatch)} with another shape"
+            )
             lines += [f"  missing: {k}" for k in b.missing[:20]]
             lines += [f"  unexpected: {k}" for k in b.unexpected[:20]]
             lines += [f"  shape: {k} file {fs} model {ms}" for k, fs, ms in b.shape_mismatch[:20]]
@@ -101,8 +103,9 @@ def read_checkpoint(path: str | Path) -> dict[str, Tensor]:
         try:
             obj = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as exc:  # unpickling / zip errors come as many types
-            raise PretrainedLoadError(f"{path}: not a torch checkpoint loadable with weights_only=True "
-                                      f"({exc})") from exc
+            raise PretrainedLoadError(
+                f"{path}: not a torch checkpoint loadable with weights_only=True ({exc})"
+            ) from exc
     if isinstance(obj, Mapping) and "state_dict" in obj and isinstance(obj["state_dict"], Mapping):
         obj = obj["state_dict"]
     if not isinstance(obj, Mapping):
@@ -111,13 +114,18 @@ def read_checkpoint(path: str | Path) -> dict[str, Tensor]:
     for key, value in obj.items():
         if not isinstance(value, Tensor):
             raise PretrainedLoadError(f"{path}: entry {key!r} is a {type(value).__name__}, not a tensor")
-        name = key[len("module."):] if key.startswith("module.") else key
+        name = key[len("module.") :] if key.startswith("module.") else key
         state[name] = value
     return state
 
 
-def load_into_backbone(backbone: nn.Module, state: Mapping[str, Tensor], target: str = "backbone",
-                       strict: bool = True, source: str = "<state dict>") -> BackboneLoadReport:
+def load_into_backbone(
+    backbone: nn.Module,
+    state: Mapping[str, Tensor],
+    target: str = "backbone",
+    strict: bool = True,
+    source: str = "<state dict>",
+) -> BackboneLoadReport:
     """Copy the backbone entries of an HRNet classification state dict into ``backbone``; report the rest."""
     own = backbone.state_dict()
     report = BackboneLoadReport(target=target)
@@ -132,19 +140,22 @@ def load_into_backbone(backbone: nn.Module, state: Mapping[str, Tensor], target:
         else:
             to_load[key] = value
     mismatched = {m[0] for m in report.shape_mismatch}
-    report.missing = [k for k in own if k not in to_load and k not in mismatched
-                      and not k.endswith("num_batches_tracked")]
+    report.missing = [
+        k for k in own if k not in to_load and k not in mismatched and not k.endswith("num_batches_tracked")
+    ]
     if strict and not report.ok:
         hint = " (is the checkpoint for another backbone?)" if report.shape_mismatch else ""
-        raise PretrainedLoadError(f"{source}: does not fit the {target} backbone{hint}\n"
-                                  + str(PretrainedReport(source, [report])))
+        raise PretrainedLoadError(
+            f"{source}: does not fit the {target} backbone{hint}\n" + str(PretrainedReport(source, [report]))
+        )
     backbone.load_state_dict(to_load, strict=False)  # absent num_batches_tracked are filled in by BatchNorm
     report.loaded = len(to_load)
     return report
 
 
-def load_pretrained(model_or_backbone: nn.Module, path: str | Path, which: str = "both",
-                    strict: bool = True) -> PretrainedReport:
+def load_pretrained(
+    model_or_backbone: nn.Module, path: str | Path, which: str = "both", strict: bool = True
+) -> PretrainedReport:
     """Load an official HRNet ImageNet checkpoint into a backbone, or a model's 'rgb' / 'lidar' / 'both' backbones.
 
     For LiDAR backbones the 3-channel stem is reused as is (the ADI has 3 channels).  With ``strict`` a missing

@@ -10,5 +10,12 @@ from roadseg_model.data.cache_dataset import (
     resize_nearest,
 )
 
-__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "AdiNorm", "CacheDataset", "DataError", "compute_adi_norm",
-           "resize_nearest"]
+__all__ = [
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "AdiNorm",
+    "CacheDataset",
+    "DataError",
+    "compute_adi_norm",
+    "resize_nearest",
+]

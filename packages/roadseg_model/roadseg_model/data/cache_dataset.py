@@ -81,8 +81,10 @@ def _check_cache(path: Path, f: h5py.File, need: Sequence[str], allow_incomplete
         raise DataError(f"{path}: dataset 'written' is missing: not a cache adi-prep finished writing, or damaged")
     written = np.asarray(f["written"][:], bool)
     if not written.all() and not allow_incomplete:
-        raise DataError(f"{path}: cache is incomplete ({int(written.sum())} of {n} frames written); "
-                        "finish it with adi-prep (it resumes) or allow incomplete caches")
+        raise DataError(
+            f"{path}: cache is incomplete ({int(written.sum())} of {n} frames written); "
+            "finish it with adi-prep (it resumes) or allow incomplete caches"
+        )
     return np.nonzero(written)[0]
 
 
@@ -169,8 +171,14 @@ def normalise_adi(adi: np.ndarray, valid: np.ndarray, norm: AdiNorm) -> np.ndarr
     return np.ascontiguousarray(x.transpose(2, 0, 1))
 
 
-def frame_inputs(rgb: np.ndarray | None, adi: np.ndarray | None, adi_valid: np.ndarray | None,
-                 size: tuple[int, int], modality: str, adi_norm: AdiNorm | None) -> dict[str, torch.Tensor]:
+def frame_inputs(
+    rgb: np.ndarray | None,
+    adi: np.ndarray | None,
+    adi_valid: np.ndarray | None,
+    size: tuple[int, int],
+    modality: str,
+    adi_norm: AdiNorm | None,
+) -> dict[str, torch.Tensor]:
     """Network inputs (1, 3, h, w) of one native-size frame, prepared exactly as CacheDataset does ('rgb', 'lidar')."""
     out: dict[str, torch.Tensor] = {}
     if "rgb" in modality:
@@ -182,17 +190,26 @@ def frame_inputs(rgb: np.ndarray | None, adi: np.ndarray | None, adi_valid: np.n
             raise ValueError("a LiDAR model needs the ADI and its valid mask")
         if adi_norm is None:
             raise ValueError("a LiDAR model needs the ADI normalisation of its training caches")
-        out["lidar"] = torch.from_numpy(normalise_adi(resize_nearest(adi, size), resize_nearest(adi_valid, size),
-                                                      adi_norm))[None]
+        out["lidar"] = torch.from_numpy(
+            normalise_adi(resize_nearest(adi, size), resize_nearest(adi_valid, size), adi_norm)
+        )[None]
     return out
 
 
 class CacheDataset(Dataset):
     """Frames of one or more HDF5 caches, resized to ``size``; see the module docstring for the items."""
 
-    def __init__(self, paths: Sequence[str | Path], size: tuple[int, int] = (384, 1280), flip: bool = False,
-                 modality: str = "rgb+lidar", adi_norm: AdiNorm | None = None, targets: bool = True,
-                 seed: int = 0, allow_incomplete: bool = False) -> None:
+    def __init__(
+        self,
+        paths: Sequence[str | Path],
+        size: tuple[int, int] = (384, 1280),
+        flip: bool = False,
+        modality: str = "rgb+lidar",
+        adi_norm: AdiNorm | None = None,
+        targets: bool = True,
+        seed: int = 0,
+        allow_incomplete: bool = False,
+    ) -> None:
         if modality not in MODALITIES:
             raise ValueError(f"modality must be one of {MODALITIES}, got {modality!r}")
         h, w = int(size[0]), int(size[1])
@@ -230,8 +247,11 @@ class CacheDataset(Dataset):
                 ref = f["rgb"] if "rgb" in f else f["adi"]
                 # frames of different sizes are stored top-left in arrays of the largest size; image_size holds
                 # each frame's own (H, W) (adi_prep.cache.writer)
-                sizes = (np.asarray(f["image_size"][:], np.int64) if "image_size" in f
-                         else np.tile([ref.shape[1], ref.shape[2]], (len(ids), 1)))
+                sizes = (
+                    np.asarray(f["image_size"][:], np.int64)
+                    if "image_size" in f
+                    else np.tile([ref.shape[1], ref.shape[2]], (len(ids), 1))
+                )
                 self.has.append({k: k in f for k in ("label", "depth", "normals", "normals_valid", "calib")})
                 self.lidar_modalities.append(_str(f.attrs.get("lidar_modality", "adi")))
             for r in rows:
@@ -242,8 +262,10 @@ class CacheDataset(Dataset):
         self.lidar_modality = self.lidar_modalities[0]  # what the model's "lidar" input is computed from
         for p, m in zip(self.paths, self.lidar_modalities, strict=True):
             if self.use_lidar and m != self.lidar_modality:
-                raise DataError(f"{p}: its second input has lidar_modality '{m}', {self.paths[0]} has "
-                                f"'{self.lidar_modality}'; caches of LiDAR ADIs and of stereo depth cannot be mixed")
+                raise DataError(
+                    f"{p}: its second input has lidar_modality '{m}', {self.paths[0]} has "
+                    f"'{self.lidar_modality}'; caches of LiDAR ADIs and of stereo depth cannot be mixed"
+                )
         if self.use_lidar and adi_norm is None:
             adi_norm = compute_adi_norm(self.paths)
         self.adi_norm = adi_norm
@@ -314,8 +336,12 @@ class CacheDataset(Dataset):
         H, W = self.native_sizes[index]
         size = self.size
         flip = self.flipped(index)
-        item: dict = {"frame_id": self.frame_ids[index], "category": self.categories[index], "index": index,
-                      "orig_size": torch.tensor([H, W], dtype=torch.int64)}
+        item: dict = {
+            "frame_id": self.frame_ids[index],
+            "category": self.categories[index],
+            "index": index,
+            "orig_size": torch.tensor([H, W], dtype=torch.int64),
+        }
 
         def fl(a: np.ndarray) -> np.ndarray:
             return np.ascontiguousarray(a[:, ::-1]) if flip else a
@@ -346,8 +372,11 @@ class CacheDataset(Dataset):
         item["depth"] = torch.from_numpy(np.ascontiguousarray(d[None]))
         if "normals" in f:
             n = fl(resize_nearest(rd("normals"), size)).astype(np.float32)
-            nv = (fl(resize_nearest(rd("normals_valid"), size)).astype(bool) if "normals_valid" in f
-                  else np.linalg.norm(n, axis=-1) > 0)
+            nv = (
+                fl(resize_nearest(rd("normals_valid"), size)).astype(bool)
+                if "normals_valid" in f
+                else np.linalg.norm(n, axis=-1) > 0
+            )
             if flip:
                 n = n * np.array([-1, 1, 1], np.float32)
             norm = np.linalg.norm(n, axis=-1, keepdims=True)
@@ -363,8 +392,10 @@ class CacheDataset(Dataset):
     def describe(self) -> str:
         """One line: frames, caches, size, modality, ADI normalisation."""
         norm = json.dumps(self.adi_norm.to_dict()) if self.adi_norm else "-"
-        return (f"{len(self)} frames from {len(self.paths)} cache(s), size {self.size[0]}x{self.size[1]}, "
-                f"modality {self.modality}, ADI norm {norm}")
+        return (
+            f"{len(self)} frames from {len(self.paths)} cache(s), size {self.size[0]}x{self.size[1]}, "
+            f"modality {self.modality}, ADI norm {norm}"
+        )
 
 
 def read_rows(f: h5py.File, name: str, r: int, H: int, W: int, path: Path, frame_id: str) -> np.ndarray:
@@ -373,8 +404,10 @@ def read_rows(f: h5py.File, name: str, r: int, H: int, W: int, path: Path, frame
     try:
         return f[name][r, :H, :W]
     except (OSError, KeyError) as exc:
-        raise DataError(f"{path}: dataset '{name}', frame {frame_id} (row {r}) cannot be read: damaged or "
-                        f"truncated cache ({exc}); `adi-prep inspect --verify` lists every damaged frame") from None
+        raise DataError(
+            f"{path}: dataset '{name}', frame {frame_id} (row {r}) cannot be read: damaged or "
+            f"truncated cache ({exc}); `adi-prep inspect --verify` lists every damaged frame"
+        ) from None
 
 
 def cache_has_labels(path: str | Path, sample: int = 3) -> bool:

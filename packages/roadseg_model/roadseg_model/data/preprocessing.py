@@ -29,8 +29,11 @@ class PreprocessingMismatch(ValueError):
 
 def contract_from_params(params: dict, lidar_modality: str = "adi") -> dict:
     """The contract part of a cache's params dict (module docstring), plus its lidar_modality."""
-    out = {k: v for k, v in params.items()
-           if (k in ("adi_mode", "pose_source") or k.startswith(("adi_", "plard_"))) and k not in _NOT_CONTRACT}
+    out = {
+        k: v
+        for k, v in params.items()
+        if (k in ("adi_mode", "pose_source") or k.startswith(("adi_", "plard_"))) and k not in _NOT_CONTRACT
+    }
     out["lidar_modality"] = lidar_modality
     return out
 
@@ -76,8 +79,11 @@ def training_contract(paths: Sequence[str | Path]) -> dict:
     for p in paths[1:]:
         diff = differences(first, cache_contract(p))
         if diff:
-            raise PreprocessingMismatch(f"{p}: preprocessed differently from {paths[0]} ("
-                                        + describe(diff).replace("(model)", f"({Path(paths[0]).name})") + ")")
+            raise PreprocessingMismatch(
+                f"{p}: preprocessed differently from {paths[0]} ("
+                + describe(diff).replace("(model)", f"({Path(paths[0]).name})")
+                + ")"
+            )
     return first
 
 
@@ -90,6 +96,8 @@ def check_cache(expected: dict | None, path: str | Path, allow_mismatch: bool = 
         return {}
     diff = differences(expected, cache_contract(path))
     if diff and not allow_mismatch:
-        raise PreprocessingMismatch(f"{path}: preprocessed differently from the model's training caches ("
-                                    f"{describe(diff)}); pass --allow-preprocessing-mismatch to use it anyway")
+        raise PreprocessingMismatch(
+            f"{path}: preprocessed differently from the model's training caches ("
+            f"{describe(diff)}); pass --allow-preprocessing-mismatch to use it anyway"
+        )
     return diff

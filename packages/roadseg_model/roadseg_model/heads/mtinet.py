@@ -39,8 +39,9 @@ class BasicBlock(nn.Module):
         self.bn1 = nn.BatchNorm2d(cout)
         self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
         self.bn2 = nn.BatchNorm2d(cout)
-        self.downsample = (nn.Sequential(nn.Conv2d(cin, cout, 1, bias=False), nn.BatchNorm2d(cout))
-                           if cin != cout else None)
+        self.downsample = (
+            nn.Sequential(nn.Conv2d(cin, cout, 1, bias=False), nn.BatchNorm2d(cout)) if cin != cout else None
+        )
 
     def forward(self, x: Tensor) -> Tensor:
         """relu(bn2(conv2(relu(bn1(conv1 x)))) + shortcut(x))."""
@@ -55,8 +56,9 @@ class SEBlock(nn.Module):
     def __init__(self, channels: int, reduction: int = 16) -> None:
         super().__init__()
         hidden = max(1, channels // reduction)
-        self.squeeze = nn.Sequential(nn.Linear(channels, hidden), nn.ReLU(inplace=True),
-                                     nn.Linear(hidden, channels), nn.Sigmoid())
+        self.squeeze = nn.Sequential(
+            nn.Linear(channels, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, channels), nn.Sigmoid()
+        )
 
     def forward(self, x: Tensor) -> Tensor:
         """Channel re-weighting of x."""
@@ -72,18 +74,21 @@ class InitialTaskPrediction(nn.Module):
         self.aux_tasks = aux_tasks
         cin = channels + prev_channels
         self.refinement = nn.ModuleDict(
-            {t: nn.Sequential(BasicBlock(cin, channels), BasicBlock(channels, channels)) for t in aux_tasks})
+            {t: nn.Sequential(BasicBlock(cin, channels), BasicBlock(channels, channels)) for t in aux_tasks}
+        )
         self.predictors = nn.ModuleDict({t: nn.Conv2d(channels, TASK_CHANNELS[t], 1) for t in aux_tasks})
 
-    def forward(self, feat: Tensor, prev: dict[str, Tensor] | None = None) -> tuple[dict[str, Tensor],
-                                                                                    dict[str, Tensor]]:
+    def forward(
+        self, feat: Tensor, prev: dict[str, Tensor] | None = None
+    ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         """(refined features per task, initial predictions per task) at this scale."""
         features, preds = {}, {}
         for t in self.aux_tasks:
             x = feat
             if prev is not None:
-                x = torch.cat([feat, F.interpolate(prev[t], size=feat.shape[-2:], mode="bilinear",
-                                                   align_corners=False)], dim=1)
+                x = torch.cat(
+                    [feat, F.interpolate(prev[t], size=feat.shape[-2:], mode="bilinear", align_corners=False)], dim=1
+                )
             features[t] = self.refinement[t](x)
             preds[t] = self.predictors[t](features[t])
         return features, preds
@@ -97,8 +102,11 @@ class FPM(nn.Module):
         self.aux_tasks = aux_tasks
         n = len(aux_tasks)
         nc = n * channels
-        self.non_linear = (nn.Sequential(BasicBlock(nc, nc // 4), BasicBlock(nc // 4, nc // 4),
-                                         nn.Conv2d(nc // 4, nc, 1)) if n > 1 else None)
+        self.non_linear = (
+            nn.Sequential(BasicBlock(nc, nc // 4), BasicBlock(nc // 4, nc // 4), nn.Conv2d(nc // 4, nc, 1))
+            if n > 1
+            else None
+        )
         self.dimensionality_reduction = BasicBlock(nc, channels)
         self.se = nn.ModuleDict({t: SEBlock(channels) for t in aux_tasks})
 
@@ -136,7 +144,8 @@ class Distillation(nn.Module):
         self.tasks = tasks
         self.aux_tasks = aux_tasks
         self.self_attention = nn.ModuleDict(
-            {t: nn.ModuleDict({a: SABlock(channels) for a in aux_tasks if a != t}) for t in tasks})
+            {t: nn.ModuleDict({a: SABlock(channels) for a in aux_tasks if a != t}) for t in tasks}
+        )
 
     def forward(self, features: dict[str, Tensor]) -> dict[str, Tensor]:
         """Distilled feature per main task (the identity when there is no other aux task)."""
@@ -157,22 +166,23 @@ class AggregationHead(nn.Module):
     def __init__(self, channels: tuple[int, ...], num_outputs: int) -> None:
         super().__init__()
         c = sum(channels)
-        self.last_layer = nn.Sequential(nn.Conv2d(c, c, 1), nn.BatchNorm2d(c), nn.ReLU(inplace=False),
-                                        nn.Conv2d(c, num_outputs, 1))
+        self.last_layer = nn.Sequential(
+            nn.Conv2d(c, c, 1), nn.BatchNorm2d(c), nn.ReLU(inplace=False), nn.Conv2d(c, num_outputs, 1)
+        )
 
     def forward(self, feats: list[Tensor]) -> Tensor:
         """Output at scale 0 resolution."""
         size = feats[0].shape[-2:]
-        x = torch.cat([feats[0]] + [F.interpolate(f, size=size, mode="bilinear", align_corners=False)
-                                    for f in feats[1:]], dim=1)
+        x = torch.cat(
+            [feats[0]] + [F.interpolate(f, size=size, mode="bilinear", align_corners=False) for f in feats[1:]], dim=1
+        )
         return self.last_layer(x)
 
 
 class MTINetDecoder(nn.Module):
     """The whole MTI-Net decoder over a 4-scale feature pyramid; ``heads`` holds the aggregation heads."""
 
-    def __init__(self, channels: tuple[int, int, int, int], tasks: tuple[str, ...],
-                 aux_tasks: tuple[str, ...]) -> None:
+    def __init__(self, channels: tuple[int, int, int, int], tasks: tuple[str, ...], aux_tasks: tuple[str, ...]) -> None:
         super().__init__()
         if not tasks:
             raise ValueError("at least one main task is needed")
@@ -185,8 +195,9 @@ class MTINetDecoder(nn.Module):
         self.aux_tasks = tuple(aux_tasks)
         self.channels = tuple(channels)
         c = self.channels
-        self.initial = nn.ModuleList([InitialTaskPrediction(self.aux_tasks, c[s], c[s + 1] if s < 3 else 0)
-                                      for s in range(4)])
+        self.initial = nn.ModuleList(
+            [InitialTaskPrediction(self.aux_tasks, c[s], c[s + 1] if s < 3 else 0) for s in range(4)]
+        )
         self.fpm = nn.ModuleDict({str(s): FPM(self.aux_tasks, c[s]) for s in (3, 2, 1)})
         self.distillation = nn.ModuleList([Distillation(self.tasks, self.aux_tasks, c[s]) for s in range(4)])
         self.heads = nn.ModuleDict({t: AggregationHead(self.channels, TASK_CHANNELS[t]) for t in self.tasks})

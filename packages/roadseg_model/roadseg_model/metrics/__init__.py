@@ -15,7 +15,22 @@ from roadseg_model.metrics.road import (
 )
 
 __all__ = [
-    "BevGrid", "bev_homography", "bev_lookup", "label_to_bev", "to_bev", "NormalAccumulator", "SilogAccumulator",
-    "angular_errors", "silog", "MetricError", "RoadCounts", "RoadEvaluator", "counts_from_label", "eval_counts",
-    "evaluate_road", "road_scores", "thresholds", "to_probability",
+    "BevGrid",
+    "bev_homography",
+    "bev_lookup",
+    "label_to_bev",
+    "to_bev",
+    "NormalAccumulator",
+    "SilogAccumulator",
+    "angular_errors",
+    "silog",
+    "MetricError",
+    "RoadCounts",
+    "RoadEvaluator",
+    "counts_from_label",
+    "eval_counts",
+    "evaluate_road",
+    "road_scores",
+    "thresholds",
+    "to_probability",
 ]

@@ -28,8 +28,10 @@ class BevGrid:
     @property
     def shape(self) -> tuple[int, int]:
         """(rows, columns) = (800, 400) for the benchmark grid."""
-        return (round((self.z_limits[1] - self.z_limits[0]) / self.res),
-                round((self.x_limits[1] - self.x_limits[0]) / self.res))
+        return (
+            round((self.z_limits[1] - self.z_limits[0]) / self.res),
+            round((self.x_limits[1] - self.x_limits[0]) / self.res),
+        )
 
     def centres(self) -> tuple[np.ndarray, np.ndarray]:
         """X (columns) and Z (rows, far first) of the cell centres, float32, as the devkit's np.arange."""
@@ -100,15 +102,22 @@ def bev_lookup(homography: np.ndarray, image_shape: tuple[int, int], grid: BevGr
     return BevLookup(grid.shape, rows, cols, img_rows, img_cols)
 
 
-def to_bev(image: np.ndarray, P2: np.ndarray, R0_rect: np.ndarray, Tr_cam_to_road: np.ndarray,
-           fill: float | int = 0, grid: BevGrid | None = None) -> np.ndarray:
+def to_bev(
+    image: np.ndarray,
+    P2: np.ndarray,
+    R0_rect: np.ndarray,
+    Tr_cam_to_road: np.ndarray,
+    fill: float | int = 0,
+    grid: BevGrid | None = None,
+) -> np.ndarray:
     """BEV (800×400 by default) of a perspective image with the frame's calibration."""
     image = np.asarray(image)
     lut = bev_lookup(bev_homography(P2, R0_rect, Tr_cam_to_road), image.shape[:2], grid)
     return lut.apply(image, fill)
 
 
-def label_to_bev(label: np.ndarray, P2: np.ndarray, R0_rect: np.ndarray, Tr_cam_to_road: np.ndarray,
-                 grid: BevGrid | None = None) -> np.ndarray:
+def label_to_bev(
+    label: np.ndarray, P2: np.ndarray, R0_rect: np.ndarray, Tr_cam_to_road: np.ndarray, grid: BevGrid | None = None
+) -> np.ndarray:
     """BEV of a cache-style label (1/0/255): cells outside the image are 255 (not evaluated, like black gt)."""
     return to_bev(np.asarray(label, np.uint8), P2, R0_rect, Tr_cam_to_road, fill=255, grid=grid)

@@ -75,8 +75,13 @@ class RoadCounts:
     images: int = 0
 
     def __add__(self, other: RoadCounts) -> RoadCounts:
-        return RoadCounts(self.fn + other.fn, self.fp + other.fp, self.pos + other.pos, self.neg + other.neg,
-                          self.images + other.images)
+        return RoadCounts(
+            self.fn + other.fn,
+            self.fp + other.fp,
+            self.pos + other.pos,
+            self.neg + other.neg,
+            self.images + other.images,
+        )
 
     @property
     def tp(self) -> np.ndarray:
@@ -189,8 +194,9 @@ class RoadEvaluator:
         return out
 
 
-def evaluate_road(preds: Iterable[np.ndarray], labels: Iterable[np.ndarray],
-                  categories: Iterable[str]) -> dict[str, dict[str, float]]:
+def evaluate_road(
+    preds: Iterable[np.ndarray], labels: Iterable[np.ndarray], categories: Iterable[str]
+) -> dict[str, dict[str, float]]:
     """Devkit metrics per category and overall for paired predictions and cache-style labels."""
     ev = RoadEvaluator()
     for p, lab, cat in zip(preds, labels, categories, strict=True):

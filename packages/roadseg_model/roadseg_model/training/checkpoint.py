@@ -30,8 +30,12 @@ def rng_state() -> dict[str, Any]:
     np_state: tuple = tuple(np.random.get_state())  # noqa: NPY002 - the legacy global RNG third-party code uses
     out: dict[str, Any] = {
         "python": [int(version), [int(x) for x in state], gauss],
-        "numpy": {"keys": torch.from_numpy(np.asarray(np_state[1], np.int64)), "pos": int(np_state[2]),
-                  "has_gauss": int(np_state[3]), "cached_gaussian": float(np_state[4])},
+        "numpy": {
+            "keys": torch.from_numpy(np.asarray(np_state[1], np.int64)),
+            "pos": int(np_state[2]),
+            "has_gauss": int(np_state[3]),
+            "cached_gaussian": float(np_state[4]),
+        },
         "torch": torch.get_rng_state(),
         "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
     }
@@ -43,8 +47,13 @@ def set_rng_state(state: dict[str, Any]) -> None:
     version, st, gauss = state["python"]
     random.setstate((int(version), tuple(int(x) for x in st), gauss))
     npst = state["numpy"]
-    legacy = ("MT19937", npst["keys"].numpy().astype(np.uint32), int(npst["pos"]), int(npst["has_gauss"]),
-              float(npst["cached_gaussian"]))
+    legacy = (
+        "MT19937",
+        npst["keys"].numpy().astype(np.uint32),
+        int(npst["pos"]),
+        int(npst["has_gauss"]),
+        float(npst["cached_gaussian"]),
+    )
     np.random.set_state(legacy)  # noqa: NPY002
     torch.set_rng_state(state["torch"])
     if state.get("cuda") and torch.cuda.is_available():
@@ -78,8 +87,10 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # UnpicklingError, zip errors, ...: all mean "refused"
-        raise CheckpointError(f"{path}: refused to load: not a checkpoint readable with weights_only=True "
-                              f"(only tensors, numbers, strings, lists and dicts are allowed): {exc}") from exc
+        raise CheckpointError(
+            f"{path}: refused to load: not a checkpoint readable with weights_only=True "
+            f"(only tensors, numbers, strings, lists and dicts are allowed): {exc}"
+        ) from exc
     if not isinstance(obj, dict) or obj.get("format") != CHECKPOINT_FORMAT or "model" not in obj:
         raise CheckpointError(f"{path}: not a roadseg checkpoint (no format '{CHECKPOINT_FORMAT}' / 'model' entry)")
     return obj

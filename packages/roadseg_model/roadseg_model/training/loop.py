@@ -140,7 +140,7 @@ class _SkippingBatchSampler(Sampler[list[int]]):
     def __iter__(self):
         idx = list(self.sampler)
         for b in range(self.skip, self.full_length()):
-            yield idx[b * self.batch_size:(b + 1) * self.batch_size]
+            yield idx[b * self.batch_size : (b + 1) * self.batch_size]
 
 
 def poly_factor(step: int, total: int, power: float = 0.9) -> float:
@@ -227,8 +227,9 @@ def _forward_inputs(model: torch.nn.Module, cfg: ModelConfig, batch: dict, dev: 
     return model(rgb, lidar)
 
 
-def _validate(model: torch.nn.Module, cfg: ModelConfig, ds: CacheDataset, device: str,
-              batch_size: int) -> dict[str, float]:
+def _validate(
+    model: torch.nn.Module, cfg: ModelConfig, ds: CacheDataset, device: str, batch_size: int
+) -> dict[str, float]:
     """Validation figures for metrics.csv: val_MaxF ... (overall, perspective), val_SILog, val_normals_mean."""
     try:
         res = evaluate_dataset(model, cfg, ds, device=device, batch_size=batch_size)
@@ -247,10 +248,18 @@ def _validate(model: torch.nn.Module, cfg: ModelConfig, ds: CacheDataset, device
     return row
 
 
-def train(model_cfg: ModelConfig, tcfg: TrainConfig, train_paths: Sequence[str | Path],
-          val_paths: Sequence[str | Path], run_dir: str | Path, resume: bool = False,
-          pretrained: str | Path | None = None, progress: bool = True,
-          log: Callable[[str], None] = click.echo, device: str | None = None) -> dict[str, Any]:
+def train(
+    model_cfg: ModelConfig,
+    tcfg: TrainConfig,
+    train_paths: Sequence[str | Path],
+    val_paths: Sequence[str | Path],
+    run_dir: str | Path,
+    resume: bool = False,
+    pretrained: str | Path | None = None,
+    progress: bool = True,
+    log: Callable[[str], None] = click.echo,
+    device: str | None = None,
+) -> dict[str, Any]:
     """Train (or continue with ``resume``) a run in ``run_dir``; returns {'epochs', 'best_maxf', 'history'}."""
     info = setup_distributed(device)
     dev = info.device
@@ -282,29 +291,39 @@ def train(model_cfg: ModelConfig, tcfg: TrainConfig, train_paths: Sequence[str |
 
     seed_everything(tcfg.seed)
     size = (tcfg.height, tcfg.width)
-    train_ds = CacheDataset(train_paths, size=size, flip=tcfg.flip, modality=model_cfg.inputs, adi_norm=adi_norm,
-                            seed=tcfg.seed)
+    train_ds = CacheDataset(
+        train_paths, size=size, flip=tcfg.flip, modality=model_cfg.inputs, adi_norm=adi_norm, seed=tcfg.seed
+    )
     val_ds = CacheDataset(val_paths, size=size, flip=False, modality=model_cfg.inputs, adi_norm=adi_norm)
     if len(train_ds) == 0:
         raise TrainingError("the training caches hold no frame")
     for role, paths in (("training", train_paths), ("validation", val_paths)):
         for p in paths:
             if not cache_has_labels(p):
-                raise TrainingError(f"{p}: no road labels (every pixel 'not evaluated', e.g. a raw-drive cache): "
-                                    f"it cannot be a {role} cache")
+                raise TrainingError(
+                    f"{p}: no road labels (every pixel 'not evaluated', e.g. a raw-drive cache): "
+                    f"it cannot be a {role} cache"
+                )
     try:
-        preprocessing = (ck["config"].get("preprocessing") if ck is not None else None) or \
-            training_contract(train_paths)
+        preprocessing = (ck["config"].get("preprocessing") if ck is not None else None) or training_contract(
+            train_paths
+        )
     except PreprocessingMismatch as exc:
         raise TrainingError(str(exc)) from None
     for vp in val_paths:
         vdiff = differences(preprocessing, cache_contract(vp))
         if vdiff:
             say(f"warning: validation cache {vp} preprocessed differently from the training caches: {describe(vdiff)}")
-    config = {"model": model_cfg.to_dict(), "train": dataclasses.asdict(tcfg), "preprocessing": preprocessing,
-              "adi_norm": adi_norm.to_dict() if adi_norm else None,
-              "train_caches": [str(p) for p in train_paths], "val_caches": [str(p) for p in val_paths],
-              "world_size": info.world_size, "pretrained": str(pretrained) if pretrained else None}
+    config = {
+        "model": model_cfg.to_dict(),
+        "train": dataclasses.asdict(tcfg),
+        "preprocessing": preprocessing,
+        "adi_norm": adi_norm.to_dict() if adi_norm else None,
+        "train_caches": [str(p) for p in train_paths],
+        "val_caches": [str(p) for p in val_paths],
+        "world_size": info.world_size,
+        "pretrained": str(pretrained) if pretrained else None,
+    }
     if info.is_main:
         (run_dir / "config.json").write_text(json.dumps(config, indent=1))
     say(f"model {model_cfg.describe()}")
@@ -315,17 +334,22 @@ def train(model_cfg: ModelConfig, tcfg: TrainConfig, train_paths: Sequence[str |
         report = load_pretrained(model, pretrained, "both")
         say(f"pretrained weights from {pretrained}: {report}")
     model.to(dev)
-    sampler: DistributedSampler = DistributedSampler(train_ds, num_replicas=info.world_size, rank=info.rank,
-                                                     shuffle=True, seed=tcfg.seed, drop_last=False)
+    sampler: DistributedSampler = DistributedSampler(
+        train_ds, num_replicas=info.world_size, rank=info.rank, shuffle=True, seed=tcfg.seed, drop_last=False
+    )
     batch_sampler = _SkippingBatchSampler(sampler, tcfg.batch_size)
-    loader = DataLoader(train_ds, batch_sampler=batch_sampler, num_workers=tcfg.workers,
-                        pin_memory=dev.startswith("cuda"), worker_init_fn=_worker_init)
+    loader = DataLoader(
+        train_ds,
+        batch_sampler=batch_sampler,
+        num_workers=tcfg.workers,
+        pin_memory=dev.startswith("cuda"),
+        worker_init_fn=_worker_init,
+    )
     full = batch_sampler.full_length()
     steps = full if tcfg.max_steps_per_epoch is None else min(full, tcfg.max_steps_per_epoch)
     total_steps = steps * tcfg.epochs
     optimizer = torch.optim.Adam(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda it: poly_factor(it, total_steps, tcfg.poly_power))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda it: poly_factor(it, total_steps, tcfg.poly_power))
     use_amp = bool(tcfg.amp and dev.startswith("cuda"))
     if tcfg.amp and not use_amp:
         say("--amp ignored: mixed precision is used on CUDA only")
@@ -346,12 +370,25 @@ def train(model_cfg: ModelConfig, tcfg: TrainConfig, train_paths: Sequence[str |
         set_rng_state(ck["rng"])
     net = DistributedDataParallel(model) if info.distributed else model
 
-    def state_dict(epochs_done: int, step_in_epoch: int = 0, sums: dict | None = None,
-                   val: dict | None = None) -> dict[str, Any]:
-        return {"format": CHECKPOINT_FORMAT, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                "scheduler": scheduler.state_dict(), "scaler": scaler.state_dict(), "epoch": epochs_done,
-                "global_step": global_step, "step_in_epoch": step_in_epoch, "partial_sums": dict(sums or {}),
-                "rng": rng_state(), "config": config, "best_maxf": best, "history": history, "val": val or {}}
+    def state_dict(
+        epochs_done: int, step_in_epoch: int = 0, sums: dict | None = None, val: dict | None = None
+    ) -> dict[str, Any]:
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "scaler": scaler.state_dict(),
+            "epoch": epochs_done,
+            "global_step": global_step,
+            "step_in_epoch": step_in_epoch,
+            "partial_sums": dict(sums or {}),
+            "rng": rng_state(),
+            "config": config,
+            "best_maxf": best,
+            "history": history,
+            "val": val or {},
+        }
 
     stopper = _StopRequest()
     stopper.install()
@@ -365,9 +402,16 @@ def train(model_cfg: ModelConfig, tcfg: TrainConfig, train_paths: Sequence[str |
             net.train()
             sums: dict[str, float] = dict(resume_sums) if skip else {}
             n = skip
-            bar = (click.progressbar(length=steps - skip, label=f"epoch {epoch + 1}/{tcfg.epochs}",
-                                     file=sys.stderr, item_show_func=lambda s: s or "")
-                   if progress and info.is_main else None)
+            bar = (
+                click.progressbar(
+                    length=steps - skip,
+                    label=f"epoch {epoch + 1}/{tcfg.epochs}",
+                    file=sys.stderr,
+                    item_show_func=lambda s: s or "",
+                )
+                if progress and info.is_main
+                else None
+            )
             if bar is not None:
                 bar.__enter__()
             try:
@@ -376,16 +420,19 @@ def train(model_cfg: ModelConfig, tcfg: TrainConfig, train_paths: Sequence[str |
                         break
                     rgb = batch["rgb"].to(dev, non_blocking=True) if model_cfg.uses_rgb else None
                     lidar = batch["lidar"].to(dev, non_blocking=True) if model_cfg.uses_lidar else None
-                    targets = {k: batch[k].to(dev, non_blocking=True)
-                               for k in ("label", "depth", "normals", "normals_valid")}
+                    targets = {
+                        k: batch[k].to(dev, non_blocking=True) for k in ("label", "depth", "normals", "normals_valid")
+                    }
                     with torch.autocast("cuda", dtype=torch.float16, enabled=use_amp):
                         out = net(rgb, lidar)
                         loss, terms = compute_loss(out, targets, model_cfg)
                     if any_rank(not bool(torch.isfinite(loss)), info):
                         values = ", ".join(f"{k} {float(v):.4g}" for k, v in _scalar_terms(terms).items())
-                        raise TrainingError(f"non-finite loss at epoch {epoch + 1}, step {global_step + 1} "
-                                            f"({values}); stopped without applying the step; {last_path} holds "
-                                            "the last good state (lower --lr or check the caches)")
+                        raise TrainingError(
+                            f"non-finite loss at epoch {epoch + 1}, step {global_step + 1} "
+                            f"({values}); stopped without applying the step; {last_path} holds "
+                            "the last good state (lower --lr or check the caches)"
+                        )
                     optimizer.zero_grad(set_to_none=True)
                     scaler.scale(loss).backward()
                     scaler.step(optimizer)
@@ -406,19 +453,26 @@ def train(model_cfg: ModelConfig, tcfg: TrainConfig, train_paths: Sequence[str |
                         if n >= steps:  # the epoch's steps are done: validate and save it below, then stop
                             break
                         barrier(info)
-                        raise TrainingInterrupted(f"interrupted at epoch {epoch + 1}, step {n} of {steps}; "
-                                                  f"{last_path} holds this point: continue with --resume")
+                        raise TrainingInterrupted(
+                            f"interrupted at epoch {epoch + 1}, step {n} of {steps}; "
+                            f"{last_path} holds this point: continue with --resume"
+                        )
             finally:
                 if bar is not None:
                     bar.__exit__(None, None, None)
-            row: dict[str, Any] = {"epoch": epoch + 1, "global_step": global_step,
-                                   "lr": optimizer.param_groups[0]["lr"]}
+            row: dict[str, Any] = {
+                "epoch": epoch + 1,
+                "global_step": global_step,
+                "lr": optimizer.param_groups[0]["lr"],
+            }
             row.update({f"train_{k}": v for k, v in _mean_over_ranks(sums, n, info).items()})
             if tcfg.precise_bn_batches > 0:  # the same batches on every rank, so the statistics agree
                 used = recalibrate_batchnorm(
-                    model, calibration_batches(len(train_ds), tcfg.batch_size, tcfg.precise_bn_batches,
-                                               tcfg.seed + epoch),
-                    dataset_loader(train_ds), lambda b: _forward_inputs(model, model_cfg, b, dev))
+                    model,
+                    calibration_batches(len(train_ds), tcfg.batch_size, tcfg.precise_bn_batches, tcfg.seed + epoch),
+                    dataset_loader(train_ds),
+                    lambda b: _forward_inputs(model, model_cfg, b, dev),
+                )
                 row["precise_bn_batches"] = used
             if info.is_main:
                 row.update(_validate(model, model_cfg, val_ds, dev, tcfg.val_batch_size))
@@ -436,8 +490,9 @@ def train(model_cfg: ModelConfig, tcfg: TrainConfig, train_paths: Sequence[str |
                 say(f"epoch {epoch + 1}: {shown}" + (" (best)" if improved else ""))
             barrier(info)
             if any_rank(stopper.requested, info):
-                raise TrainingInterrupted(f"interrupted after epoch {epoch + 1}; {last_path} holds it: continue "
-                                          "with --resume")
+                raise TrainingInterrupted(
+                    f"interrupted after epoch {epoch + 1}; {last_path} holds it: continue with --resume"
+                )
     finally:
         stopper.uninstall()
         train_ds.close()
@@ -445,5 +500,12 @@ def train(model_cfg: ModelConfig, tcfg: TrainConfig, train_paths: Sequence[str |
     return {"epochs": tcfg.epochs, "best_maxf": best, "history": history, "run_dir": str(run_dir)}
 
 
-__all__ = ["TrainConfig", "TrainingError", "TrainingInterrupted", "CheckpointError", "train", "poly_factor",
-           "write_metrics"]
+__all__ = [
+    "TrainConfig",
+    "TrainingError",
+    "TrainingInterrupted",
+    "CheckpointError",
+    "train",
+    "poly_factor",
+    "write_metrics",
+]

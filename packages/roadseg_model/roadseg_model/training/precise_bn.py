@@ -29,12 +29,13 @@ def calibration_batches(n_items: int, batch_size: int, max_batches: int, seed: i
         return []
     order = np.random.default_rng(seed).permutation(n_items)
     n = min(max_batches, (n_items + batch_size - 1) // batch_size)
-    return [order[i * batch_size:(i + 1) * batch_size].tolist() for i in range(n)]
+    return [order[i * batch_size : (i + 1) * batch_size].tolist() for i in range(n)]
 
 
 @torch.no_grad()
-def recalibrate_batchnorm(model: nn.Module, batches: Sequence[list[int]], load: Callable[[list[int]], dict],
-                          forward: Callable[[dict], object]) -> int:
+def recalibrate_batchnorm(
+    model: nn.Module, batches: Sequence[list[int]], load: Callable[[list[int]], dict], forward: Callable[[dict], object]
+) -> int:
     """Reset BN running statistics and set them to the average over ``batches``; returns the batches used.
 
     ``load(indices)`` returns a collated batch, ``forward(batch)`` runs the model on it.  Momentum ``None`` makes
