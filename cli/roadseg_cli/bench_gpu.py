@@ -136,10 +136,7 @@ def predict_drive(tmp: Path, device: str, frames: int, size_kind: str, backbone:
     """`roadseg predict --drive` on a synthetic drive with a freshly built checkpoint: seconds per frame."""
     import subprocess
 
-    import torch
-    from roadseg_model.data import AdiNorm
-    from roadseg_model.model import build_model, get_config
-    from roadseg_model.training.checkpoint import model_checkpoint, save_atomic
+    from roadseg_cli.benchmarks.streaming import untrained_checkpoint
 
     py = sys.executable
     synth = subprocess.run(
@@ -160,14 +157,7 @@ def predict_drive(tmp: Path, device: str, frames: int, size_kind: str, backbone:
         check=True,
     )
     drive = synth.stdout.strip().splitlines()[-1]
-    cfg = get_config("paper-fusion-sd-n", backbone=backbone)
-    conf = {
-        "model": cfg.to_dict(),
-        "train": {"height": h, "width": w},
-        "adi_norm": AdiNorm((0.1,) * 3, (0.2,) * 3).to_dict(),
-        "preprocessing": {"adi_mode": "temporal", "pose_source": "groundtruth", "lidar_modality": "adi"},
-    }
-    ck = save_atomic(model_checkpoint(build_model(cfg), conf), tmp / "model.pt")
+    ck = untrained_checkpoint(tmp / "model.pt", backbone, h, w)
     t0 = time.perf_counter()
     res = subprocess.run(
         [
@@ -190,7 +180,6 @@ def predict_drive(tmp: Path, device: str, frames: int, size_kind: str, backbone:
     wall = time.perf_counter() - t0
     if res.returncode != 0:
         return {"error": (res.stdout + res.stderr)[-500:]}
-    del torch
     return {
         "frames": frames,
         "wall_s": wall,

@@ -44,6 +44,25 @@ def _predict(ck: Path, drive: str, out: Path, workers: int) -> tuple[float, floa
     return 1.0 / float(m.group(1)), float(med.group(1)) / 1e3, float(med.group(2)) / 1e3
 
 
+def untrained_checkpoint(path: Path, backbone: str, h: int, w: int) -> Path:
+    """A paper-fusion-sd-n checkpoint with random weights (seed 0) whose preprocessing record asks for the
+    temporal ADI with ground-truth poses: what the timing benchmarks predict with on synthetic drives."""
+    import torch
+    from roadseg_model.data import AdiNorm
+    from roadseg_model.model import build_model, get_config
+    from roadseg_model.training.checkpoint import model_checkpoint, save_atomic
+
+    cfg = get_config("paper-fusion-sd-n", backbone=backbone)
+    torch.manual_seed(0)
+    conf = {
+        "model": cfg.to_dict(),
+        "train": {"height": h, "width": w},
+        "adi_norm": AdiNorm((0.1,) * 3, (0.2,) * 3).to_dict(),
+        "preprocessing": {"adi_mode": "temporal", "pose_source": "groundtruth", "lidar_modality": "adi"},
+    }
+    return save_atomic(model_checkpoint(build_model(cfg), conf), path)
+
+
 def bench_streamed(quick: bool) -> dict[str, Any]:
     """Per-frame time of the sequential and the streamed (1 worker) paths on a synthetic KITTI-size drive.
 
@@ -51,10 +70,6 @@ def bench_streamed(quick: bool) -> dict[str, Any]:
     hides. The model (paper-fusion-sd-n, HRNet-W18-Small-v2, 128x384 quick / 192x640 full) is sized so that
     both stages take a similar time on the 2-core CPU.
     """
-    import torch
-    from roadseg_model.data import AdiNorm
-    from roadseg_model.model import build_model, get_config
-    from roadseg_model.training.checkpoint import model_checkpoint, save_atomic
 
     frames = 8 if quick else 30
     h, w = (128, 384) if quick else (192, 640)
@@ -76,15 +91,7 @@ def bench_streamed(quick: bool) -> dict[str, Any]:
             check=True,
         )
         drive = synth.stdout.strip().splitlines()[-1]
-        cfg = get_config("paper-fusion-sd-n", backbone="hrnet_w18_small_v2")
-        torch.manual_seed(0)
-        conf = {
-            "model": cfg.to_dict(),
-            "train": {"height": h, "width": w},
-            "adi_norm": AdiNorm((0.1,) * 3, (0.2,) * 3).to_dict(),
-            "preprocessing": {"adi_mode": "temporal", "pose_source": "groundtruth", "lidar_modality": "adi"},
-        }
-        ck = save_atomic(model_checkpoint(build_model(cfg), conf), t / "m.pt")
+        ck = untrained_checkpoint(t / "m.pt", "hrnet_w18_small_v2", h, w)
         t0 = time.perf_counter()
         t_seq, t_prep, t_model = _predict(ck, drive, t / "seq", 0)
         t_stream, _, _ = _predict(ck, drive, t / "stream", 1)

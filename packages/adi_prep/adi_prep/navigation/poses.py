@@ -32,6 +32,7 @@ from adi_prep.navigation.ins_gnss import (
     run_filter,
     smoother_solution,
 )
+from adi_prep.navigation.so3 import exp_so3, log_so3, rotation_angle
 
 SOURCES = ("oxts", "filter", "smoother")
 #: scans at most this far outside the OXTS span are extrapolated (KITTI's last scan often ends a few ms later)
@@ -63,32 +64,6 @@ def orthonormalize(R: np.ndarray) -> np.ndarray:
     return U @ Vt
 
 
-def _rotvec_to_matrix(r: np.ndarray) -> np.ndarray:
-    """Rodrigues: (..., 3) rotation vectors -> (..., 3, 3) matrices."""
-    ang = np.linalg.norm(r, axis=-1)
-    safe = np.where(ang > 1e-12, ang, 1.0)
-    k = r / safe[..., None]
-    K = np.zeros(r.shape + (3,))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
-    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = k[..., 2], -k[..., 1], k[..., 0]
-    s, c = np.sin(ang)[..., None, None], (1 - np.cos(ang))[..., None, None]
-    return np.eye(3) + s * K + c * (K @ K)
-
-
-def rotation_angle(R: np.ndarray) -> np.ndarray:
-    """Rotation angle (rad) of (..., 3, 3) rotation matrices, from the trace (clipped)."""
-    tr = np.trace(R, axis1=-2, axis2=-1)
-    return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
-
-
-def _matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotations -> rotation vectors (angles below pi)."""
-    ang = rotation_angle(R)
-    v = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
-    s = np.where(ang > 1e-9, ang / (2.0 * np.sin(np.maximum(ang, 1e-9))), 0.5)
-    return v * s[..., None]
-
-
 def interpolate_poses(
     t: np.ndarray, T: np.ndarray, t_query: np.ndarray, max_extrapolation_s: float = 0.0
 ) -> np.ndarray:
@@ -105,8 +80,8 @@ def interpolate_poses(
     out[:, 3, 3] = 1.0
     out[:, :3, 3] = T[i, :3, 3] + a * (T[i + 1, :3, 3] - T[i, :3, 3])
     R0, R1 = T[i, :3, :3], T[i + 1, :3, :3]
-    dr = _matrix_to_rotvec(np.swapaxes(R0, -1, -2) @ R1)
-    out[:, :3, :3] = R0 @ _rotvec_to_matrix(dr * a)
+    dr = log_so3(np.swapaxes(R0, -1, -2) @ R1)
+    out[:, :3, :3] = R0 @ exp_so3(dr * a)
     return out
 
 
