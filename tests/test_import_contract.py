@@ -55,6 +55,10 @@ def violations(root: Path = ROOT) -> list[str]:
         for line, mod in imported_modules(path):
             if mod.split(".")[0] == "adi_prep":
                 out.append(f"{path.relative_to(root)}:{line}: roadseg_model imports adi_prep ({mod})")
+    for path in sorted((root / "packages").rglob("*.py")):  # the libraries know no UI toolkit: the CLI is click
+        for line, mod in imported_modules(path):
+            if mod.split(".")[0] == "click":
+                out.append(f"{path.relative_to(root)}:{line}: a library module imports click")
     return out
 
 

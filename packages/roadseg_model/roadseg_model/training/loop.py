@@ -30,7 +30,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import click
 import numpy as np
 import torch
 from torch.nn.parallel import DistributedDataParallel
@@ -227,14 +226,43 @@ def _forward_inputs(model: torch.nn.Module, cfg: ModelConfig, batch: dict, dev: 
     return model(rgb, lidar)
 
 
+class TextProgress:
+    """A plain progress line on stderr ('label done/total info'): the library's default, no UI toolkit needed.
+
+    The CLI passes its own factory (a click progress bar) as ``train(progress=...)``; any callable
+    ``(total, label) -> object with __enter__/__exit__/update(n, info)`` works.
+    """
+
+    def __init__(self, total: int, label: str) -> None:
+        self.total, self.label, self.done = total, label, 0
+
+    def __enter__(self) -> TextProgress:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    def update(self, n: int, info: str = "") -> None:
+        """Advance by n steps and redraw the line."""
+        self.done += n
+        sys.stderr.write(f"\r{self.label} {self.done}/{self.total} {info}")
+        sys.stderr.flush()
+
+
 def _validate(
-    model: torch.nn.Module, cfg: ModelConfig, ds: CacheDataset, device: str, batch_size: int
+    model: torch.nn.Module,
+    cfg: ModelConfig,
+    ds: CacheDataset,
+    device: str,
+    batch_size: int,
+    log: Callable[[str], None] = print,
 ) -> dict[str, float]:
     """Validation figures for metrics.csv: val_MaxF ... (overall, perspective), val_SILog, val_normals_mean."""
     try:
         res = evaluate_dataset(model, cfg, ds, device=device, batch_size=batch_size)
     except MetricError as exc:
-        click.echo(f"validation metrics unavailable: {exc}", err=True)
+        log(f"validation metrics unavailable: {exc}")
         return {}
     row: dict[str, float] = {}
     overall = res.get("perspective", {}).get("overall")
@@ -256,8 +284,8 @@ def train(
     run_dir: str | Path,
     resume: bool = False,
     pretrained: str | Path | None = None,
-    progress: bool = True,
-    log: Callable[[str], None] = click.echo,
+    progress: bool | Callable[[int, str], Any] = True,
+    log: Callable[[str], None] = print,
     device: str | None = None,
 ) -> dict[str, Any]:
     """Train (or continue with ``resume``) a run in ``run_dir``; returns {'epochs', 'best_maxf', 'history'}."""
@@ -402,16 +430,10 @@ def train(
             net.train()
             sums: dict[str, float] = dict(resume_sums) if skip else {}
             n = skip
-            bar = (
-                click.progressbar(
-                    length=steps - skip,
-                    label=f"epoch {epoch + 1}/{tcfg.epochs}",
-                    file=sys.stderr,
-                    item_show_func=lambda s: s or "",
-                )
-                if progress and info.is_main
-                else None
-            )
+            bar = None
+            if progress and info.is_main:
+                make_bar = progress if callable(progress) else TextProgress
+                bar = make_bar(steps - skip, f"epoch {epoch + 1}/{tcfg.epochs}")
             if bar is not None:
                 bar.__enter__()
             try:
@@ -475,7 +497,7 @@ def train(
                 )
                 row["precise_bn_batches"] = used
             if info.is_main:
-                row.update(_validate(model, model_cfg, val_ds, dev, tcfg.val_batch_size))
+                row.update(_validate(model, model_cfg, val_ds, dev, tcfg.val_batch_size, say))
                 row["seconds"] = time.perf_counter() - t0
                 history.append(row)
                 maxf = row.get("val_MaxF", -math.inf)
