@@ -10,7 +10,8 @@ import h5py
 import numpy as np
 import pytest
 from adi_prep._testing.fakedrive import FakeDriveConfig, write_fake_drive
-from adi_prep.cache import pipeline
+from adi_prep.adi.formula import AdiParams
+from adi_prep.cache import runner
 from adi_prep.cache.inspect import describe_cache
 from adi_prep.cache.pipeline import PrepConfig, compute_frame, drive_frame_jobs, drive_poses, run_kitti
 from adi_prep.cache.reader import read_frame
@@ -110,7 +111,7 @@ def _all_datasets(path: Path) -> dict:
 
 def test_resume_after_an_interruption_equals_an_uninterrupted_run(full_cache, fake_drive, tmp_path, monkeypatch):
     out = tmp_path / "resumed.h5"
-    real = pipeline.compute_frame
+    real = runner.compute_frame  # the write loop's frame computation
     calls = {"n": 0}
 
     def failing(job, config, *args):
@@ -119,14 +120,14 @@ def test_resume_after_an_interruption_equals_an_uninterrupted_run(full_cache, fa
             raise RuntimeError("simulated crash")
         return real(job, config, *args)
 
-    monkeypatch.setattr(pipeline, "compute_frame", failing)
+    monkeypatch.setattr(runner, "compute_frame", failing)
     with pytest.raises(RuntimeError, match="simulated crash"):
         run_kitti(fake_drive, out, GT)
     assert not out.exists()
     with h5py.File(partial_path(out), "r") as f:
         assert f["written"][()].tolist() == [True, True, True, False, False]
         assert not f.attrs["complete"]
-    monkeypatch.setattr(pipeline, "compute_frame", real)
+    monkeypatch.setattr(runner, "compute_frame", real)
     summary = run_kitti(fake_drive, out, GT)
     assert summary.resumed == 3 and summary.written == 2
     assert out.exists() and not partial_path(out).exists()
@@ -145,7 +146,7 @@ def test_resume_after_an_interruption_equals_an_uninterrupted_run(full_cache, fa
 def test_different_parameters_are_refused(full_cache, fake_drive, tmp_path):
     out = tmp_path / "c.h5"
     shutil.copy(full_cache, out)
-    other = PrepConfig(pose_source="groundtruth", adi=pipeline.AdiParams(window_h=11))
+    other = PrepConfig(pose_source="groundtruth", adi=AdiParams(window_h=11))
     with pytest.raises(CacheError, match="different parameters.*adi_window_h"):
         run_kitti(fake_drive, out, other)
     with pytest.raises(CacheError, match=r"different parameters \(frames\)"):

@@ -1,0 +1,179 @@
+"""Per-frame computation: a FrameJob's image, scans and labels -> the ADI channels and targets (FrameRecord)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from adi_prep.adi.multi import channels_adi
+from adi_prep.adi.plard import plard_adi
+from adi_prep.adi.targets import (
+    depth_image,
+    label_from_ground_truth,
+    label_from_road_mask,
+    normals_image,
+    unknown_label,
+)
+from adi_prep.cache.jobs import FrameJob, PrepConfig
+from adi_prep.cache.writer import FrameRecord
+from adi_prep.geometry.projection import merge_projections, project_to_image, velo_to_image_matrix
+from adi_prep.readers import (
+    KittiFormatError,
+    decode_road_gt,
+    read_image,
+    read_velodyne_bin,
+)
+
+# ---- per-frame computation ------------------------------------------------------------------------------------
+#: a scan with fewer points is empty or truncated, not data: a real HDL-64E sweep has ~120,000, the synthetic
+#: world's smallest test drives ~1,000 (README "Data layout")
+MIN_SCAN_POINTS = 100
+
+
+def _read_scan(path: Path) -> np.ndarray:
+    """A scan with at least MIN_SCAN_POINTS points (KittiFormatError naming the file otherwise)."""
+    pts = read_velodyne_bin(path)
+    if len(pts) < MIN_SCAN_POINTS:
+        what = "an empty file" if len(pts) == 0 else f"only {len(pts)} points"
+        raise KittiFormatError(path, f"{what} (a scan needs at least {MIN_SCAN_POINTS}): empty or truncated scan")
+    return pts
+
+
+def _read_channel(
+    candidates: list[tuple[Path, np.ndarray]], skip_bad: bool, notes: list[str], cache: dict
+) -> tuple[np.ndarray, np.ndarray, Path] | None:
+    """The first readable candidate scan of a channel (only the first one unless skip_bad)."""
+    for j, (path, T) in enumerate(candidates):
+        key = str(path)
+        try:
+            if key not in cache:
+                cache[key] = _read_scan(path)
+            if j:
+                notes.append(f"{candidates[0][0]}: unreadable, channel uses {path} instead")
+            return cache[key], T, path
+        except KittiFormatError as exc:
+            if not skip_bad or j == len(candidates) - 1:
+                raise
+            notes.append(str(exc))
+    return None
+
+
+def compute_frame(
+    job: FrameJob, config: PrepConfig, skip_bad: bool = False, scan_cache: dict | None = None
+) -> FrameRecord:
+    """Read a frame's image, scans and ground truth; compute the ADI channels and the targets.
+
+    ``scan_cache`` (path -> points), when given, keeps the scans read for the next frames (a sequential run
+    reads each scan once instead of three times); entries not used by this frame are evicted.
+    """
+    timings: dict[str, float] = {}
+    cpu: dict[str, float] = {}  # process CPU seconds per stage (the honest figure on a shared machine)
+    notes: list[str] = []
+    t0, c0 = time.perf_counter(), time.process_time()
+    rgb = read_image(job.image_path)
+    if rgb.ndim != 3:
+        raise KittiFormatError(job.image_path, f"expected a colour image, got shape {rgb.shape}")
+    H, W = rgb.shape[:2]
+    if job.label_kind == "road_gt":
+        road, valid = decode_road_gt(read_image(job.label_path))
+        if road.shape != (H, W):
+            raise KittiFormatError(job.label_path, f"ground truth {road.shape} does not match the image {H}x{W}")
+        label = label_from_ground_truth(road, valid)
+    elif job.label_kind == "mask":
+        mask = read_image(job.label_path)
+        if mask.shape[:2] != (H, W):
+            raise KittiFormatError(job.label_path, f"road mask {mask.shape} does not match the image {H}x{W}")
+        label = label_from_road_mask(mask)
+    else:
+        label = unknown_label(H, W)
+    scans: list[tuple[np.ndarray, np.ndarray, Path]] = []
+    cache: dict = {} if scan_cache is None else scan_cache
+    if job.channels and job.channels[0]:
+        for cands in job.channels:
+            got = _read_channel(cands, skip_bad if scans else False, notes, cache)
+            scans.append(got)
+    elif not job.allow_missing_scans:
+        raise KittiFormatError(
+            job.image_path.parent.parent / "velodyne" / f"{job.frame_id}.bin",
+            "velodyne scan not found (pass --allow-missing-scans to write the frame with empty LiDAR channels)",
+        )
+    else:
+        notes.append(f"{job.frame_id}: no velodyne scan; LiDAR channels left empty")
+    if scan_cache is not None:
+        used = {str(path) for _, _, path in scans}
+        for key in [k for k in scan_cache if k not in used]:
+            del scan_cache[key]
+    timings["reading"] = time.perf_counter() - t0
+    cpu["reading"] = time.process_time() - c0
+
+    P = velo_to_image_matrix(job.P2, job.R0_rect, job.Tr_velo_to_cam)
+    T_cam_velo = np.asarray(job.R0_rect) @ np.asarray(job.Tr_velo_to_cam)
+    prm = config.adi
+    if not scans:
+        zeros3 = np.zeros((H, W, 3), dtype=np.float32)
+        return FrameRecord(
+            rgb=rgb,
+            adi=zeros3,
+            adi_valid=np.zeros((H, W, 3), bool),
+            depth=np.zeros((H, W)),
+            normals=zeros3,
+            normals_valid=np.zeros((H, W), bool),
+            label=label,
+            timestamp_ns=job.timestamp_ns,
+            pose=job.pose,
+            P2=job.P2,
+            R0_rect=job.R0_rect,
+            Tr_velo_to_cam=job.Tr_velo_to_cam,
+            Tr_cam_to_road=job.Tr_cam_to_road,
+            timings=timings,
+            problems=notes,
+            timings_cpu=cpu,
+        )
+    t1, c1 = time.perf_counter(), time.process_time()
+    by_path: dict[str, object] = {}
+    projections = []
+    for pts, T, path in scans:
+        key = str(path)
+        if key not in by_path:
+            by_path[key] = project_to_image(pts, P, H, W, T_t_s=T, min_depth=prm.min_depth)
+        projections.append(by_path[key])
+    timings["projection"] = time.perf_counter() - t1
+    cpu["projection"] = time.process_time() - c1
+    t2, c2 = time.perf_counter(), time.process_time()
+    if config.adi_mode == "plard":
+        img1, valid1 = plard_adi(scans[0][0], P, H, W, config.plard)
+        adi = np.repeat(img1[..., None], 3, axis=2)
+        adi_valid = np.repeat(valid1[..., None], 3, axis=2)
+    elif config.adi_mode == "standard" or job.standard:
+        adi, adi_valid = channels_adi([projections[0]] * 3, prm, np.float16)
+    else:
+        adi, adi_valid = channels_adi(projections, prm, np.float16)
+    timings["adi"] = time.perf_counter() - t2
+    cpu["adi"] = time.process_time() - c2
+    t3, c3 = time.perf_counter(), time.process_time()
+    unique = list({id(p): p for p in projections}.values())
+    merged = merge_projections(unique)
+    depth = depth_image(merged, np.float16)  # scattered straight into the cache's float16
+    normals, normals_valid = normals_image(merged, T_cam_velo, config.normals, dtype=np.float16)
+    timings["targets"] = time.perf_counter() - t3
+    cpu["targets"] = time.process_time() - c3
+    return FrameRecord(
+        rgb=rgb,
+        adi=adi.astype(np.float16, copy=False),
+        adi_valid=adi_valid,
+        depth=depth,
+        normals=normals,
+        normals_valid=normals_valid,
+        label=label,
+        timestamp_ns=job.timestamp_ns,
+        pose=job.pose,
+        P2=job.P2,
+        R0_rect=job.R0_rect,
+        Tr_velo_to_cam=job.Tr_velo_to_cam,
+        Tr_cam_to_road=job.Tr_cam_to_road,
+        timings=timings,
+        problems=notes,
+        timings_cpu=cpu,
+    )

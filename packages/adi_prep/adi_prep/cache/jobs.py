@@ -1,0 +1,158 @@
+"""Preprocessing configuration and records: PrepConfig (the cache's params), FrameJob, RunSummary."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from adi_prep.adi.formula import AdiParams
+from adi_prep.adi.multi import ADI_MODES
+from adi_prep.adi.plard import PlardParams
+from adi_prep.adi.targets import (
+    NormalParams,
+)
+from adi_prep.cache.writer import CacheError
+from adi_prep.readers import read_image
+from adi_prep.readers.scan_times import TIMESTAMP_FALLBACKS
+
+POSE_SOURCES = ("smoother", "filter", "oxts", "groundtruth")
+ROAD_SPLITS = ("train", "val", "test")
+TRAIN_MAX_INDEX = 67  # public 3MT code: indices 000000-000067 of each category train, the rest validate
+TRAIN_FRACTION = 0.7  # categories without indices above 67 (small synthetic sets): the first 70 % train
+LAGS = (1, 2)
+
+
+class PipelineError(CacheError):
+    """Bad input for a preprocessing run; the message starts with the offending path."""
+
+
+@dataclass(frozen=True)
+class PrepConfig:
+    """Every parameter that changes the cache's content (stored as the cache's ``params``)."""
+
+    adi_mode: str = "temporal"
+    pose_source: str = "smoother"
+    # scan times when velodyne_points/timestamps.txt is bad: 'none' stops, 'oxts' takes the synced OXTS stamps
+    # (readers.scan_times; a missing file always falls back to them, reported)
+    timestamp_fallback: str = "none"
+    adi: AdiParams = field(default_factory=AdiParams)
+    normals: NormalParams = field(default_factory=NormalParams)
+    plard: PlardParams = field(default_factory=PlardParams)
+
+    def __post_init__(self) -> None:
+        if self.adi_mode not in ADI_MODES:
+            raise ValueError(f"adi mode must be one of {ADI_MODES}, got {self.adi_mode!r}")
+        if self.pose_source not in POSE_SOURCES:
+            raise ValueError(f"pose source must be one of {POSE_SOURCES}, got {self.pose_source!r}")
+        if self.timestamp_fallback not in TIMESTAMP_FALLBACKS:
+            raise ValueError(
+                f"timestamp fallback must be one of {TIMESTAMP_FALLBACKS}, got {self.timestamp_fallback!r}"
+            )
+
+    def to_dict(self) -> dict:
+        """Flat-ish dict: adi_mode, pose_source, adi_window_h, ... (the ``params`` JSON)."""
+        out = {
+            "adi_mode": self.adi_mode,
+            "pose_source": self.pose_source,
+            "adi_scale_range": [0.0, 1.0],
+            "adi_channels": ["t", "t-1 in frame t", "t-2 in frame t"],
+            "start_of_drive_rule": "channel k reuses the nearest existing scan after t-k (t itself at t=0)",
+            "depth": "camera z of the aggregated t, t-1, t-2 points, nearest per pixel",
+            "normals_method": "PCA of 3-D window neighbours, camera frame, facing the camera",
+        }
+        out.update({f"adi_{k}": v for k, v in asdict(self.adi).items()})
+        out.update({f"normals_{k}": v for k, v in asdict(self.normals).items()})
+        if self.adi_mode == "plard":
+            out.update({f"plard_{k}": v for k, v in asdict(self.plard).items()})
+        return out
+
+
+def prep_config_from_params(params: dict) -> PrepConfig:
+    """The PrepConfig that wrote a cache, from its params (or a model's preprocessing record): adi_mode,
+    pose_source, adi_* and plard_* keys; the targets' parameters (normals_*) keep their defaults when absent."""
+
+    def sub(prefix: str, cls):
+        names = {f.name for f in fields(cls)}
+        vals = {k[len(prefix) :]: v for k, v in params.items() if k.startswith(prefix) and k[len(prefix) :] in names}
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in vals.items()})
+
+    try:
+        return PrepConfig(
+            adi_mode=params.get("adi_mode", "temporal"),
+            pose_source=params.get("pose_source", "smoother"),
+            adi=sub("adi_", AdiParams),
+            normals=sub("normals_", NormalParams),
+            plard=sub("plard_", PlardParams),
+        )
+    except TypeError as exc:
+        raise ValueError(f"preprocessing parameters do not fit this version: {exc}") from None
+
+
+@dataclass
+class FrameJob:
+    """One frame to compute: everything a worker needs, small and picklable."""
+
+    slot: int
+    frame_id: str
+    source: str
+    category: str
+    image_path: Path
+    # channel k (0 = t): candidate (scan path, T_velo(t)<-velo(s)) in order of preference; [] = no scan
+    channels: list[list[tuple[Path, np.ndarray]]]
+    P2: np.ndarray
+    R0_rect: np.ndarray  # 4x4
+    Tr_velo_to_cam: np.ndarray  # 4x4
+    Tr_cam_to_road: np.ndarray | None
+    label_kind: str = "none"  # "none" | "road_gt" | "mask"
+    label_path: Path | None = None
+    pose: np.ndarray | None = None
+    timestamp_ns: int = 0
+    standard: bool = False  # no temporal channels available (road frame without mapping): standard ADI
+    allow_missing_scans: bool = False
+
+
+@dataclass
+class RunSummary:
+    """What a run did: frames, timings, problems."""
+
+    out: Path
+    total: int = 0
+    written: int = 0
+    resumed: int = 0
+    skipped: list[str] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+    stage_seconds: dict = field(default_factory=dict)
+    up_to_date: bool = False
+
+    def text(self) -> str:
+        """The closing summary printed by the commands."""
+        per = self.seconds / self.written if self.written else 0.0
+        lines = [
+            f"{self.out}: {self.written} frames written this run, {self.resumed} resumed, "
+            f"{len(self.skipped)} left out, {self.total} in the cache"
+            + (" (already complete: nothing to do)" if self.up_to_date else "")
+        ]
+        lines += self.notes
+        if self.written:
+            stages = ", ".join(f"{k} {v / self.written * 1e3:.1f} ms" for k, v in self.stage_seconds.items())
+            lines.append(f"time: {self.seconds:.1f} s, {per * 1e3:.1f} ms per frame ({stages})")
+        if self.problems:
+            lines.append(f"problems ({len(self.problems)}):")
+            lines += [f"  {p}" for p in self.problems[:50]]
+            if len(self.problems) > 50:
+                lines.append(f"  ... and {len(self.problems) - 50} more (see the cache's 'problems' attribute)")
+        return "\n".join(lines)
+
+
+def png_size(path: Path) -> tuple[int, int]:
+    """(H, W) from a PNG header (no decoding); falls back to decoding for other files."""
+    with open(path, "rb") as fh:
+        head = fh.read(24)
+    if len(head) == 24 and head[:8] == b"\x89PNG\r\n\x1a\n":
+        return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
+    img = read_image(path)
+    return img.shape[0], img.shape[1]

@@ -1,0 +1,242 @@
+"""Road benchmark -> cache: the train/val/test split rule, the labelled-frame checks and `adi-prep road`
+(run_road); the split rule and mapping are documented in cache.pipeline."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from adi_prep.cache.jobs import (
+    ROAD_SPLITS,
+    TRAIN_FRACTION,
+    TRAIN_MAX_INDEX,
+    FrameJob,
+    PipelineError,
+    PrepConfig,
+    RunSummary,
+    png_size,
+)
+from adi_prep.cache.raw_drive import drive_frame_jobs, drive_poses, parse_shard
+from adi_prep.cache.runner import run_jobs
+from adi_prep.cache.writer import CacheWriter
+from adi_prep.readers import (
+    KittiFormatError,
+    RawDrive,
+    RoadDataset,
+    read_road_mapping,
+)
+
+
+# ---- road benchmark ----------------------------------------------------------------------------------------------
+def split_road_frames(dataset, split: str) -> list:
+    """The frames of ``train`` / ``val`` / ``test`` (see the module docstring for the rule)."""
+    if split == "test":
+        return list(dataset)
+    if split not in ("train", "val"):
+        raise ValueError(f"split must be one of {ROAD_SPLITS}, got {split!r}")
+    frames = list(dataset)
+    out = []
+    for cat in dict.fromkeys(getattr(f, "category", "") for f in frames):
+        group = sorted((f for f in frames if getattr(f, "category", "") == cat), key=lambda f: f.index)
+        if max(f.index for f in group) > TRAIN_MAX_INDEX:  # the real benchmark: the public 3MT code's split
+            train = [f for f in group if f.index <= TRAIN_MAX_INDEX]
+        else:  # a smaller set (synthetic): the same 70/30 by position
+            train = group[: int(round(TRAIN_FRACTION * len(group)))]
+        chosen = {id(f) for f in train}
+        out += [f for f in group if (id(f) in chosen) == (split == "train")]
+    return out
+
+
+def _check_labelled_frames(dataset, frames: list, split: str, skip_bad: bool, problems: list[str]) -> list:
+    """Train / val frames need their ground truth, and ground truth needs its image: an error naming the file,
+    or with skip_bad the frame left out and reported (a missing label would silently drop a category)."""
+    if split == "test":
+        return frames
+    gt_dir = dataset.split_dir / "gt_image_2"
+    names = {f.name for f in dataset}
+    orphans = []
+    if gt_dir.is_dir():
+        for path in sorted(gt_dir.glob("*_road_*.png")):
+            cat, _, idx = path.stem.partition("_road_")
+            if cat in dataset.categories and f"{cat}_{idx}" not in names:
+                orphans.append(dataset.split_dir / "image_2" / f"{cat}_{idx}.png")
+    for img in orphans:
+        if not skip_bad:
+            raise PipelineError(
+                img,
+                "image not found, but its road ground truth exists (a frame of a labelled "
+                "split; --skip-bad leaves it out and reports it)",
+            )
+        problems.append(f"left out {img.stem}: {img}: image not found (its ground truth exists)")
+    kept = []
+    for f in frames:
+        if f.has_ground_truth:
+            kept.append(f)
+            continue
+        if not skip_bad:
+            raise PipelineError(
+                f.gt_path,
+                f"road ground truth of {f.name} not found (a frame of the labelled "
+                f"{split!r} split; --skip-bad leaves it out and reports it)",
+            )
+        problems.append(f"left out {f.name}: {f.gt_path}: road ground truth not found")
+    return kept
+
+
+def run_road(
+    road_root: str | Path,
+    out: str | Path,
+    split: str,
+    config: PrepConfig,
+    raw_root: str | Path | None = None,
+    mapping: str | Path | None = None,
+    shard: str | None = None,
+    workers: int = 1,
+    skip_bad: bool = False,
+    overwrite: bool = False,
+    allow_missing_scans: bool = False,
+    progress=None,
+    compression: str = "lzf",
+) -> RunSummary:
+    """`adi-prep road`: one split of the road benchmark -> one cache."""
+    if split not in ROAD_SPLITS:
+        raise ValueError(f"split must be one of {ROAD_SPLITS}, got {split!r}")
+    if (raw_root is None) != (mapping is None):
+        raise PipelineError(Path(mapping or raw_root), "--raw-root and --mapping go together")
+    kitti_split = "testing" if split == "test" else "training"
+    try:
+        dataset = RoadDataset(road_root, kitti_split)
+        mapping_d = read_road_mapping(mapping) if mapping is not None else {}
+    except KittiFormatError as exc:
+        raise PipelineError(exc.path, exc.problem) from None
+    frames = split_road_frames(dataset, split)
+    problems: list[str] = []
+    frames = _check_labelled_frames(dataset, frames, split, skip_bad, problems)
+    si, sn = parse_shard(shard)
+    frames = [f for j, f in enumerate(frames) if j % sn == si]
+    if not frames:
+        raise PipelineError(dataset.split_dir, f"no frames in split {split!r} (shard {shard!r})")
+    sizes = []
+    for f in frames:
+        try:
+            sizes.append(png_size(f.image_path))
+        except OSError as exc:
+            raise PipelineError(f.image_path, f"cannot read the image ({exc})") from None
+    H, W = max(s[0] for s in sizes), max(s[1] for s in sizes)
+    drives: dict[str, tuple[RawDrive, np.ndarray]] = {}
+    jobs: list[FrameJob] = []
+    n_temporal = 0
+    for slot, f in enumerate(frames):
+        try:
+            c = f.calib
+        except KittiFormatError as exc:
+            if not skip_bad:
+                raise PipelineError(exc.path, exc.problem) from None
+            problems.append(f"left out {f.name}: {exc}")
+            continue
+        calib = {
+            "P2": c.P2,
+            "R0_rect": c.R0_rect_4x4,
+            "Tr_velo_to_cam": c.Tr_velo_to_cam_4x4,
+            "Tr_cam_to_road": c.Tr_cam_to_road_4x4,
+            "T_velo_imu": c.Tr_imu_to_velo_4x4,
+        }
+        label_kind = "road_gt" if f.has_ground_truth else "none"
+        entry = mapping_d.get((kitti_split, f.name))
+        job = None
+        if entry is not None:
+            rel, index = entry
+            key = str(Path(raw_root) / rel)
+            try:
+                if key not in drives:
+                    drive = RawDrive(key)
+                    poses, probs = drive_poses(drive, config.pose_source, config.timestamp_fallback)
+                    problems += [p for p in probs if p not in problems]
+                    drives[key] = (drive, poses)
+                drive, poses = drives[key]
+                pos = int(np.flatnonzero(drive.frame_ids == index)[0]) if np.any(drive.frame_ids == index) else -1
+                if pos < 0:
+                    raise PipelineError(drive.path, f"frame {index} (mapped from {f.name}) not in the drive")
+            except KittiFormatError as exc:
+                raise PipelineError(exc.path, exc.problem) from None
+            job = drive_frame_jobs(
+                drive, [pos], poses, config, calib=calib, slots=[slot], frame_ids={slot: f.name}, labels=False
+            )[0]
+            job.source, job.category = str(dataset.split_dir), f.category
+            job.image_path = f.image_path
+            job.label_kind, job.label_path = label_kind, f.gt_path
+            n_temporal += 1
+        if job is None:
+            vp = f.velodyne_path
+            channels = [[(vp, np.eye(4))]] if vp is not None else []
+            job = FrameJob(
+                slot=slot,
+                frame_id=f.name,
+                source=str(dataset.split_dir),
+                category=f.category,
+                image_path=f.image_path,
+                channels=channels,
+                P2=calib["P2"],
+                R0_rect=calib["R0_rect"],
+                Tr_velo_to_cam=calib["Tr_velo_to_cam"],
+                Tr_cam_to_road=calib["Tr_cam_to_road"],
+                label_kind=label_kind,
+                label_path=f.gt_path,
+                standard=True,
+                allow_missing_scans=allow_missing_scans,
+            )
+            if vp is None and not allow_missing_scans and not skip_bad:
+                raise PipelineError(
+                    f.velodyne_candidates[0],
+                    f"velodyne scan of {f.name} not found (nor {f.velodyne_candidates[1]}); pass "
+                    "--allow-missing-scans to write the frame with empty LiDAR channels, or "
+                    "--skip-bad to leave it out",
+                )
+        jobs.append(job)
+    params = config.to_dict() | {
+        "road_root": str(Path(road_root).resolve()),
+        "split": split,
+        "split_rule": f"train: index <= {TRAIN_MAX_INDEX} per category (first "
+        f"{TRAIN_FRACTION:.0%} where no index > {TRAIN_MAX_INDEX}), "
+        "val: the rest, test: data_road/testing",
+        "raw_root": str(Path(raw_root).resolve()) if raw_root else None,
+        "mapping": str(Path(mapping).resolve()) if mapping else None,
+        "shard": f"{si}/{sn}",
+        "allow_missing_scans": allow_missing_scans,
+        "compression": compression or "none",
+    }
+    writer = CacheWriter(
+        out,
+        [f.name for f in frames],
+        [str(dataset.split_dir)] * len(frames),
+        [f.category for f in frames],
+        H,
+        W,
+        params,
+        {"road_root": str(Path(road_root).resolve()), "raw_drives": sorted(drives)},
+        overwrite=overwrite,
+        compression=compression,
+    )
+    summary = RunSummary(
+        out=Path(out), total=len(frames), resumed=writer.resumed, problems=problems, up_to_date=writer.up_to_date
+    )
+    summary.notes += writer.notes
+    if writer.retrying:
+        summary.notes.append(
+            f"{len(writer.retrying)} frame(s) left out by an earlier --skip-bad run are tried again "
+            f"({', '.join(writer.retrying[:5])}{' ...' if len(writer.retrying) > 5 else ''})"
+        )
+    if n_temporal and config.adi_mode == "temporal":
+        summary.notes.append(
+            f"{n_temporal} of {len(frames)} frames with 3-channel ADIs through the mapping, the rest standard ADIs"
+        )
+    if writer.up_to_date:
+        return summary
+    try:
+        run_jobs(jobs, writer, config, skip_bad=skip_bad, workers=workers, progress=progress, summary=summary)
+        writer.finalize()
+    finally:
+        writer.close()
+    summary.total = len(frames) - len(summary.skipped) - (len(frames) - len(jobs))
+    return summary
