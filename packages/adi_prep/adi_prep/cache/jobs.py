@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -32,11 +33,11 @@ class PipelineError(CacheError):
 class PrepConfig:
     """Every parameter that changes the cache's content (stored as the cache's ``params``)."""
 
-    adi_mode: str = "temporal"
-    pose_source: str = "smoother"
+    adi_mode: Literal["temporal", "standard", "plard"] = "temporal"
+    pose_source: Literal["smoother", "filter", "oxts", "groundtruth"] = "smoother"
     # scan times when velodyne_points/timestamps.txt is bad: 'none' stops, 'oxts' takes the synced OXTS stamps
     # (readers.scan_times; a missing file always falls back to them, reported)
-    timestamp_fallback: str = "none"
+    timestamp_fallback: Literal["none", "oxts"] = "none"
     adi: AdiParams = field(default_factory=AdiParams)
     normals: NormalParams = field(default_factory=NormalParams)
     plard: PlardParams = field(default_factory=PlardParams)

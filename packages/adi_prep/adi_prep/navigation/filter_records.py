@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from typing import Literal
 
 import numpy as np
 
@@ -24,11 +25,11 @@ _NAV_INFLATE = slice(0, 9)  # attitude, velocity, position: the states inflated 
 class NavConfig:
     """Tuning of the INS/GNSS filter (SI units; PSDs per Groves §14.2.6; docs/navigation_noise.md for the fit)."""
 
-    loop: str = "closed"
-    filter_states: str = "auto"
+    loop: Literal["open", "closed"] = "closed"
+    filter_states: Literal["auto", "15"] = "auto"
     use_velocity: bool = False
     # OXTS roll/pitch/yaw as a measurement: 'auto' = only for point-sampled (10 Hz) records
-    attitude_aiding: str = "auto"
+    attitude_aiding: Literal["auto", "on", "off"] = "auto"
     # OXTS attitude error: Gauss-Markov (SD att_sigma_rad, RT3003 datasheet 0.03/0.03/0.1 deg) + white part; the
     # white SD is of the order of the standstill jitter of the real records (roll/pitch 0.004 deg, heading
     # 0.01-0.03 deg per record), set with the fleet NIS (docs/navigation_noise.md)
@@ -80,7 +81,7 @@ class NavConfig:
     adaptive_max_scale: float = 30.0  # largest factor (the floor is 0.01)
     adaptive_window_s: float = 30.0
     good_navstat: tuple[int, ...] = (4,)
-    imu_average: str = "auto"
+    imu_average: Literal["auto", "end", "trapezoid", "spline"] = "auto"
     hole_factor: float = 3.0
 
     def __post_init__(self) -> None:
