@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from roadseg_cli.options import POSITIVE, check_output
+from roadseg_cli.options import POSITIVE, check_output, run_lock
 
 
 @click.command("export-png")
@@ -35,7 +35,11 @@ def export_png(cache: Path, out: Path, frames: str | None, max_depth: float) -> 
         raise click.ClickException(str(exc)) from None
     out.mkdir(parents=True, exist_ok=True)
     written = 0
-    with click.progressbar(positions, label="frames", file=sys.stderr) as bar:
-        for i in bar:
-            written += len(export_pngs(cache, i, out, max_depth=max_depth))
+    lock = run_lock(out / "export-png")
+    try:
+        with click.progressbar(positions, label="frames", file=sys.stderr) as bar:
+            for i in bar:
+                written += len(export_pngs(cache, i, out, max_depth=max_depth))
+    finally:
+        lock.release()
     click.echo(f"{out}: {written} images from {len(positions)} frames of {cache}")

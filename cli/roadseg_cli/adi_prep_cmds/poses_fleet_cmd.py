@@ -8,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from roadseg_cli.options import check_output
+from roadseg_cli.options import check_output, run_lock
 
 
 @click.command("poses-fleet")
@@ -34,8 +34,7 @@ from roadseg_cli.options import check_output
 )
 def poses_fleet(root: Path, out: Path, filter_states: str, fit: bool) -> None:
     """Run the INS/GNSS smoother over every KITTI drive (folders with oxts/) under ROOT and report consistency."""
-    from adi_prep.navigation.fleet import find_drives, run_fleet, write_fleet_report
-    from adi_prep.navigation.ins_gnss import NavConfig
+    from adi_prep.navigation.fleet import find_drives
 
     check_output(out, "dir")
     drives = find_drives(root)
@@ -45,6 +44,18 @@ def poses_fleet(root: Path, out: Path, filter_states: str, fit: bool) -> None:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise click.ClickException(f"{out}: cannot create the output folder ({exc.strerror})") from None
+    lock = run_lock(out / "poses-fleet")
+    try:
+        _run_modes(root, out, drives, filter_states, fit)
+    finally:
+        lock.release()
+
+
+def _run_modes(root: Path, out: Path, drives: list[Path], filter_states: str, fit: bool) -> None:
+    """The fleet report for each filter mode (and the noise fit): the body of poses-fleet."""
+    from adi_prep.navigation.fleet import run_fleet, write_fleet_report
+    from adi_prep.navigation.ins_gnss import NavConfig
+
     modes = ["auto", "15"] if filter_states == "both" else [filter_states]
     for mode in modes:
         with click.progressbar(
