@@ -96,7 +96,7 @@ def _run_options() -> list[Callable]:
             type=click.Choice(["lzf", "gzip", "none"]),
             default="lzf",
             show_default=True,
-            help="HDF5 filter per frame chunk: lzf (fast, ~2 MB per KITTI frame), gzip (level 4, ~25 % "
+            help="HDF5 filter per frame chunk: lzf (fast, ~2.4 MB per KITTI frame), gzip (level 4, ~25 % "
             "smaller, slower), none (~10 MB per frame).",
         ),
         click.option(

@@ -16,6 +16,9 @@ camera images (``rgb``) are stored raw: LZF finds almost nothing to remove in ca
 on the KITTI road samples, 83 % at best) but compressing them took ~13 ms CPU per KITTI frame, 40 % of the whole
 write; the LiDAR images (mostly empty) still shrink 10-15 fold.  The file grows by ~0.15 MB per frame (~8 %).
 ``gzip`` (chosen for size) compresses ``rgb`` too.  Readers see no difference (HDF5 filters are per chunk).
+Under ``lzf`` the frame chunks are encoded by ``chunk_codec`` and written as stored bytes (LZF stream + Fletcher-32,
+the same pipeline HDF5 would run): the same decoded data at ~12 instead of ~39 ms CPU per KITTI frame, ~13 %
+larger (its encoder only looks for repeats 1-3 bytes back; liblzf also finds them farther back).
 
 Images of different sizes (the road benchmark has 370-375 x 1224-1242) are stored top-left aligned in arrays of
 the largest size; ``image_size`` (N, 2) holds each frame's native (H, W), and the padding has label 255, empty
@@ -33,9 +36,10 @@ from pathlib import Path
 
 import h5py
 import numpy as np
-from h5py import h5s
+from h5py import h5s, h5z
 
 import adi_prep
+from adi_prep.cache.chunk_codec import encode_chunk
 from adi_prep.cache.lock import OutputLock, OutputLocked
 
 FRAME_DATASETS = {
@@ -367,16 +371,22 @@ class CacheWriter:
 
         The same bytes as the high-level assignment (the value converted to the dataset's dtype first), without
         its per-call name lookup and selection objects (~0.1 ms each, 17 writes a frame); a value whose shape is
-        not the row's goes through the high-level assignment (its broadcasting and errors).
+        not the row's goes through the high-level assignment (its broadcasting and errors).  A frame chunk of an
+        (LZF +) Fletcher-32 dataset is encoded here and written as stored bytes (``chunk_codec``): the same
+        decoded chunk in ~1/3 of liblzf's time.
         """
         got = self._rows.get(name)
         if got is None:
             ds = self._open()[name]
-            got = self._rows[name] = (ds, ds.dtype, ds.shape[1:])
-        ds, dtype, row = got
+            got = self._rows[name] = (ds, ds.dtype, ds.shape[1:], _direct_codec(ds))
+        ds, dtype, row, lzf = got
         arr = np.ascontiguousarray(value, dtype=dtype)
         if arr.shape != row:
             ds[i] = value
+            return
+        if lzf is not None:
+            mask, payload = encode_chunk(arr, lzf)
+            ds.id.write_direct_chunk((i,) + (0,) * len(row), payload, mask)
             return
         fspace = ds.id.get_space()
         fspace.select_hyperslab((i,) + (0,) * len(row), (1, *row))
@@ -444,6 +454,16 @@ class CacheWriter:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _direct_codec(ds: h5py.Dataset) -> bool | None:
+    """Whether ``chunk_codec`` writes this dataset's frame chunks: True for LZF + Fletcher-32, False for
+    Fletcher-32 alone, None for any other pipeline or chunking (gzip, unfiltered: HDF5 writes those)."""
+    if ds.chunks != (1, *ds.shape[1:]):
+        return None
+    plist = ds.id.get_create_plist()
+    filters = tuple(plist.get_filter(k)[0] for k in range(plist.get_nfilters()))
+    return {(h5z.FILTER_LZF, h5z.FILTER_FLETCHER32): True, (h5z.FILTER_FLETCHER32,): False}.get(filters)
 
 
 def _copy_frames(src: h5py.File, dst: h5py.File, keep: np.ndarray) -> None:
