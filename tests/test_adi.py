@@ -147,6 +147,35 @@ def test_fast_equals_reference_on_a_street_scan(street_scan):
     assert np.median(fast[~ground]) > 3 * np.median(fast[ground])
 
 
+def _adi_values_by_pairs(proj: Projection, params: AdiParams) -> np.ndarray:
+    """The vectorised V of the previous release (window_pairs + bincount): the compiled loop's bit oracle."""
+    K = len(proj)
+    p, q, off_index, offsets = window_pairs(
+        proj, params.window_h, params.window_w, params.max_3d_dist_m, params.max_3d_dist_rel
+    )
+    inv_dist = (1.0 / np.sqrt((offsets**2).sum(axis=1))).astype(np.float32)
+    z = np.ascontiguousarray(proj.xyz[:, 2])
+    val = np.abs(z[p] - z[q]) * inv_dist[off_index]
+    sums = np.bincount(p, weights=val, minlength=K) + np.bincount(q, weights=val, minlength=K)
+    cnt = np.bincount(p, minlength=K) + np.bincount(q, minlength=K)
+    out = np.zeros(K, dtype=np.float32)
+    out[cnt > 0] = sums[cnt > 0] / cnt[cnt > 0]
+    return out
+
+
+@pytest.mark.parametrize("params", [AdiParams(), AdiParams(window_h=5, window_w=9, max_3d_dist_rel=0.1)])
+def test_compiled_adi_has_the_bits_of_the_pair_formulation(street_scan, params):
+    # at KITTI size (the half-resolution street scan: ~9k points), the float32 test and float64 sums in the same
+    # order give the same bits
+    proj = project_to_image(street_scan, kitti_P(1.0), 375, 1242)
+    assert len(proj) > 5000
+    ws = index_workspace(375, 1242, params.window_h, params.window_w)
+    fast = adi_values(proj, params, workspace=ws)
+    assert fast.dtype == np.float32 and fast.tobytes() == _adi_values_by_pairs(proj, params).tobytes()
+    assert np.all(ws == -1)  # the workspace is left empty for the next call
+    assert adi_values(proj, params, workspace=ws).tobytes() == fast.tobytes()
+
+
 # ---- 3 channels --------------------------------------------------------------------------------------------------
 def test_temporal_channels_and_standard(street_scan):
     P = kitti_P(0.5)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+import numba
 import numpy as np
 
 from adi_prep.geometry.projection import Projection
@@ -256,20 +257,71 @@ def window_pairs_by_point(
 
 
 def adi_values(proj: Projection, params: AdiParams | None = None, workspace: np.ndarray | None = None) -> np.ndarray:
-    """Unscaled V (m/px, float32) of every point of the projection: the fast, vectorised version."""
+    """Unscaled V (m/px, float32) of every point of the projection: one compiled pass over the half window.
+
+    The pairs of :func:`window_pairs` in its order (offset-major, p ascending), the same float32 3-D test and
+    value |Z_p - Z_q| / |offset|, summed per point in float64 as ``bincount(p) + bincount(q)`` would: the same
+    bits as the vectorised formulation (a test keeps it as the oracle), without its pair arrays.
+    ``workspace`` (:func:`index_workspace`) saves the index image's allocation; it is left all -1 again.
+    """
     params = params or AdiParams()
     K = len(proj)
-    p, q, off_index, offsets = window_pairs(
-        proj, params.window_h, params.window_w, params.max_3d_dist_m, params.max_3d_dist_rel, workspace
-    )
+    ry, rx = params.window_h // 2, params.window_w // 2
+    offsets = half_window_offsets(params.window_h, params.window_w)
+    if K == 0 or offsets.shape[0] == 0:
+        return np.zeros(K, dtype=np.float32)
+    Wp = proj.width + 2 * rx
+    v0 = int(proj.v.min())
+    size = (int(proj.v.max()) - v0 + 1 + 2 * ry) * Wp
+    if workspace is not None and workspace.dtype == np.int32 and workspace.ndim == 1 and workspace.shape[0] >= size:
+        index_img = workspace[:size]
+    else:
+        index_img = np.full(size, -1, dtype=np.int32)
+    plin = (proj.v.astype(np.intp) + (ry - v0)) * Wp + (proj.u.astype(np.intp) + rx)
+    index_img[plin] = np.arange(K, dtype=np.int32)
+    xt, g = _pair_thresholds(proj, params.max_3d_dist_m, params.max_3d_dist_rel)
     inv_dist = (1.0 / np.sqrt((offsets**2).sum(axis=1))).astype(np.float32)
-    z = np.ascontiguousarray(proj.xyz[:, 2])
-    val = np.abs(z[p] - z[q]) * inv_dist[off_index]
-    sums = np.bincount(p, weights=val, minlength=K) + np.bincount(q, weights=val, minlength=K)
-    cnt = np.bincount(p, minlength=K) + np.bincount(q, minlength=K)
+    lin_off = offsets[:, 0] * Wp + offsets[:, 1]
+    try:
+        return _adi_kernel(index_img, plin, lin_off, xt, g, inv_dist)
+    finally:
+        index_img[plin] = -1  # leave the workspace empty for the next call
+
+
+@numba.njit(cache=True, nogil=True)
+def _adi_kernel(
+    index_img: np.ndarray, plin: np.ndarray, lin_off: np.ndarray, xt: np.ndarray, g: np.ndarray, inv_dist: np.ndarray
+) -> np.ndarray:  # pragma: no cover
+    """V per point: the loop of :func:`adi_values` (float32 test and values, float64 sums per side)."""
+    K = plin.shape[0]
+    sum_p = np.zeros(K)
+    sum_q = np.zeros(K)
+    count = np.zeros(K, dtype=np.int64)
+    for o in range(lin_off.shape[0]):
+        shift = lin_off[o]
+        w = inv_dist[o]
+        for p in range(K):
+            q = index_img[plin[p] + shift]
+            if q < 0:
+                continue
+            thr = g[p] + g[q]
+            thr = thr * thr
+            d = xt[0, q] - xt[0, p]
+            d2 = d * d
+            d = xt[1, q] - xt[1, p]
+            d2 = d2 + d * d
+            d = xt[2, q] - xt[2, p]
+            d2 = d2 + d * d
+            if d2 <= thr:
+                val = np.float64(abs(xt[2, p] - xt[2, q]) * w)
+                sum_p[p] += val
+                sum_q[q] += val
+                count[p] += 1
+                count[q] += 1
     out = np.zeros(K, dtype=np.float32)
-    has = cnt > 0
-    out[has] = sums[has] / cnt[has]
+    for k in range(K):
+        if count[k] > 0:
+            out[k] = (sum_p[k] + sum_q[k]) / count[k]
     return out
 
 
