@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 OUT ?= runs/demo
 PYTEST_ARGS ?=
 
-.PHONY: install test test-slow demo bench bench-quick bench-gpu lint check format clean paper faults
+.PHONY: install test test-slow demo bench bench-prep bench-quick bench-gpu lint check format clean paper faults
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -41,6 +41,11 @@ paper: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m roadseg_cli.bench --out bench
+
+# `adi-prep kitti` frames/s on one core, this checkout beside PREP_BASELINE (a git revision), in one run
+PREP_BASELINE ?= f563cda
+bench-prep: $(STAMP)
+	$(BIN)/python -m roadseg_cli.benchmarks.prep_throughput --out bench --baseline "$(PREP_BASELINE)"
 
 bench-quick: $(STAMP)
 	BENCH_QUICK=1 $(BIN)/python -m roadseg_cli.bench --out bench/quick

@@ -78,6 +78,11 @@ def run_benchmarks(quick: bool) -> dict[str, Any]:
     if nav_epoch_s is not None:
         stages["pose_estimation"] = nav_epoch_s
     results["stages"] = stages
+    from roadseg_cli.benchmarks.prep_throughput import bench_prep_throughput
+
+    results["prep_throughput"] = _section(
+        "adi-prep kitti on one core: this code vs a baseline", bench_prep_throughput, quick
+    )
 
     configs = MODEL_CONFIGS[:2] + MODEL_CONFIGS[-1:] if quick else MODEL_CONFIGS
     models: dict[str, dict[str, float]] = {}
@@ -152,6 +157,9 @@ def markdown_table(results: dict[str, Any]) -> str:
     lines += [
         f"| {k} | {v:.3g} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in results["baselines"].items()
     ]
+    from roadseg_cli.benchmarks.prep_throughput import markdown_lines
+
+    lines += markdown_lines(results.get("prep_throughput"))
     lines += _engines_lines(results.get("engines")) + _streamed_lines(results.get("streamed"))
     nav_table = results["navigation"].get("table_md")
     if nav_table:

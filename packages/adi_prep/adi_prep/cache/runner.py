@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+from adi_prep.cache.chunk_codec import fletcher32
 from adi_prep.cache.jobs import RunSummary
 from adi_prep.cache.lock import die_with_parent
 from adi_prep.cache.writer import CacheWriter, FrameRecord
@@ -92,6 +93,11 @@ def run_frames(
     summary = summary or RunSummary(out=writer.out)
     pending = set(writer.pending())
     todo = [it for it in items if it.slot in pending]
+    if todo:
+        # numba's first dispatch in a process sets up its compiler (~0.35 s, compiled kernels then load from their
+        # cache in ~10 ms each); done before the clock, so the summary's time per frame is the loop's steady rate,
+        # and before a pool forks, so the workers inherit it
+        fletcher32(b"\0\0")
     t_start = time.perf_counter()
     names = {it.slot: it.name for it in todo}
     handle = frame_handler(writer, summary, skip_bad, names.__getitem__)
