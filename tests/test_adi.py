@@ -29,8 +29,14 @@ from adi_prep.adi import (
 )
 from adi_prep.adi.formula import index_workspace, window_pairs, window_pairs_by_point
 from adi_prep.adi.plard import idw_fill, plard_window_adi
-from adi_prep.adi.targets import point_normals_reference, symmetric_eig3
+from adi_prep.adi.targets import (
+    neighbour_moment_sums,
+    normals_from_moment_sums,
+    point_normals_reference,
+    symmetric_eig3,
+)
 from adi_prep.geometry import Projection, project_to_image, velo_to_image_matrix
+from scipy.sparse import coo_array
 
 
 def hand_projection(pix, xyz, H=20, W=20) -> Projection:
@@ -243,6 +249,67 @@ def test_fast_normals_equal_the_plain_loop_reference(street_scan):
     both = pts[valid_ref[pts]]
     np.testing.assert_allclose(np.abs(np.einsum("ki,ki->k", n[both], n_ref[both])), 1.0, atol=1e-5)
     assert np.all(n[~valid] == 0)
+
+
+def sparse_moment_sums(proj: Projection, prm: NormalParams) -> np.ndarray:
+    """The former point_normals sums: A·F + Aᵀ·F + F with A the 0/1 adjacency of window_pairs_by_point's pairs."""
+    K = len(proj)
+    p, q = window_pairs_by_point(proj, prm.window_h, prm.window_w, prm.max_3d_dist_m, prm.max_3d_dist_rel)
+    X = proj.xyz.astype(np.float64)
+    F = np.empty((K, 10), dtype=np.float64)
+    F[:, 0] = 1.0
+    F[:, 1:4] = X
+    for k, (i, j) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))):
+        np.multiply(X[:, i], X[:, j], out=F[:, 4 + k])
+    if not p.shape[0]:
+        return F.copy()
+    ones = np.ones(p.shape[0])
+    S = coo_array((ones, (p, q)), shape=(K, K)) @ F
+    S += coo_array((ones, (q[::-1], p[::-1])), shape=(K, K)) @ F
+    S += F
+    return S
+
+
+def assert_same_bits(a: np.ndarray, b: np.ndarray) -> None:
+    assert a.dtype == b.dtype and a.shape == b.shape
+    np.testing.assert_array_equal(a.view(np.uint8), b.view(np.uint8))
+
+
+def test_moment_sums_and_normals_equal_the_sparse_products_bit_for_bit():
+    # a KITTI-size scan (64 x 4,000 rays, ~36,000 points in the 375 x 1242 image, ~450,000 pairs): the compiled
+    # pass adds in the sparse products' order, so the same float64 bits, and the same normals
+    T = np.eye(4)
+    T[2, 3] = 1.73
+    pts = scan(T, FakeDriveConfig(n_beams=64, n_azimuth=4000), np.random.default_rng(3))
+    proj = project_to_image(pts, kitti_P(1.0), 375, 1242)
+    prm = NormalParams()
+    S_ref = sparse_moment_sums(proj, prm)
+    assert len(proj) > 30_000 and S_ref[:, 0].sum() - len(proj) > 2 * 300_000  # pairs, counted twice
+    S = neighbour_moment_sums(proj, prm)
+    assert_same_bits(S, S_ref)
+    n, valid = point_normals(proj, prm)
+    n_ref, valid_ref = normals_from_moment_sums(S_ref, prm)
+    assert valid.sum() > 10_000
+    assert_same_bits(n, n_ref)
+    np.testing.assert_array_equal(valid, valid_ref)
+
+
+@pytest.mark.parametrize("window", [(15, 15), (15, 5), (3, 3), (1, 5), (5, 1), (1, 1)])
+def test_moment_sums_equal_the_sparse_products_on_every_window(window):
+    # a random sparse projection with clustered depths, touching the image borders, some coordinates -0.0
+    # (kept by F itself where no pair at all: the (1, 1) window)
+    rng = np.random.default_rng(11)
+    H, W = 40, 50
+    lin = np.sort(np.concatenate([[0, W - 1, H * W - W, H * W - 1], rng.choice(np.arange(W, H * W - W), 700, False)]))
+    pix = np.stack([lin % W, lin // W], 1)
+    n = len(lin)
+    xyz = np.stack([rng.choice([8.0, 12.0], n) + rng.normal(0, 0.2, n), rng.normal(0, 2, n), rng.normal(0, 1, n)], 1)
+    xyz[::7, 1] = -0.0
+    proj = hand_projection(pix, xyz, H=H, W=W)
+    prm = NormalParams(window_h=window[0], window_w=window[1])
+    S_ref = sparse_moment_sums(proj, prm)
+    assert (S_ref[:, 0].max() > 1) == (window != (1, 1))
+    assert_same_bits(neighbour_moment_sums(proj, prm), S_ref)
 
 
 def test_normals_of_a_hand_made_plane_and_a_line():

@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from adi_prep.adi.formula import window_pairs_by_point
+from adi_prep.adi._kernels import window_moment_sums
 from adi_prep.geometry.projection import Projection
 from adi_prep.geometry.transforms import as_homogeneous
 
@@ -92,39 +92,42 @@ def symmetric_eig3(a00, a01, a02, a11, a12, a22) -> tuple[np.ndarray, np.ndarray
 _MOMENTS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
+def neighbour_moment_sums(proj: Projection, params: NormalParams | None = None) -> np.ndarray:
+    """(K, 10) float64 count and raw moments [1, x, y, z, xx, xy, xz, yy, yz, zz] of each point's neighbours and itself.
+
+    Neighbours: the correlated pairs p < q of :func:`window_pairs_by_point` (window and float32 3-D test) in both
+    directions.  One compiled pass (:func:`adi_prep.adi._kernels.window_moment_sums`) that adds in the order of
+    the sparse products A·F + Aᵀ·F + F (A the 0/1 adjacency of the pairs, scipy's coo_matmat_dense over the
+    (p, q)-sorted pairs), so the same bits as that formulation (the tests keep it as the oracle).
+    """
+    params = params or NormalParams()
+    # half thresholds 0.5 (max_3d_dist_m + max_3d_dist_rel |X|), operation for operation as window_pairs_by_point
+    xt = np.ascontiguousarray(proj.xyz.T)
+    g = np.sqrt(xt[0] * xt[0] + xt[1] * xt[1] + xt[2] * xt[2])
+    g *= np.float32(0.5 * params.max_3d_dist_rel)
+    g += np.float32(0.5 * params.max_3d_dist_m)
+    u, v = proj.u.astype(np.int64), proj.v.astype(np.int64)
+    ry, rx = params.window_h // 2, params.window_w // 2
+    return window_moment_sums(u, v, np.ascontiguousarray(proj.xyz), g, proj.width, ry, rx)
+
+
 def point_normals(proj: Projection, params: NormalParams | None = None) -> tuple[np.ndarray, np.ndarray]:
     """PCA normals (K, 3) float32 in the points' own frame (velodyne of frame t) and a (K,) validity mask.
 
-    The neighbour sums go through sparse products: with A the 0/1 adjacency of the correlated pairs p < q
-    (:func:`window_pairs_by_point`) and F = [1, x, y, z, xx, xy, xz, yy, yz, zz] per point (float64),
-    A·F + Aᵀ·F + F holds each point's count and raw moments over its neighbours plus itself; the covariance is
-    E[X Xᵀ] - μ μᵀ (float64: at 80 m the cancellation costs ~1e-12 m², far below any accepted λ).
+    From each point's count and raw moments over its neighbours plus itself (:func:`neighbour_moment_sums`), the
+    covariance is E[X Xᵀ] - μ μᵀ (float64: at 80 m the cancellation costs ~1e-12 m², far below any accepted λ).
     :func:`point_normals_reference` is the plain-loop oracle.
     """
-    from scipy.sparse import coo_array
-
     params = params or NormalParams()
     K = len(proj)
     if K == 0:
         return np.zeros((0, 3), dtype=np.float32), np.zeros(0, dtype=bool)
-    p, q = window_pairs_by_point(proj, params.window_h, params.window_w, params.max_3d_dist_m, params.max_3d_dist_rel)
-    X = proj.xyz.astype(np.float64)
-    F = np.empty((K, 10), dtype=np.float64)
-    F[:, 0] = 1.0
-    F[:, 1:4] = X
-    for k, (i, j) in enumerate(_MOMENTS):
-        np.multiply(X[:, i], X[:, j], out=F[:, 4 + k])
-    if p.shape[0]:
-        # the pairs sorted by (p, q): row p of A sums its q ascending, and the reversed pairs give row q of A^T its
-        # p descending; the order window_pairs (by offset, then p) gives them, so the same float64 bits
-        idx = np.int32 if K < 2**31 else np.int64
-        ones = np.ones(p.shape[0])
-        p, q = p.astype(idx, copy=False), q.astype(idx, copy=False)
-        S = coo_array((ones, (p, q)), shape=(K, K)) @ F
-        S += coo_array((ones, (q[::-1], p[::-1])), shape=(K, K)) @ F
-        S += F
-    else:
-        S = F.copy()
+    return normals_from_moment_sums(neighbour_moment_sums(proj, params), params)
+
+
+def normals_from_moment_sums(S: np.ndarray, params: NormalParams) -> tuple[np.ndarray, np.ndarray]:
+    """The normals (K, 3) float32 and validity mask of :func:`point_normals` from the (K, 10) moment sums."""
+    K = S.shape[0]
     cnt = S[:, 0]
     valid = cnt >= params.min_points
     sel = np.flatnonzero(valid)
