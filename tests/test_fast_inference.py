@@ -56,7 +56,11 @@ def test_every_bn_of_the_model_is_folded_and_the_outputs_agree(model):
         cmp = compare_outputs(ref, got)
         assert cmp["max_abs_prob_diff"] < 1e-4, (name, cmp)
         assert cmp["threshold_agreement"] > 0.999, (name, cmp)
-        assert torch.allclose(got["D"], ref["D"], atol=1e-3), name
+        # the depth head is unnormalised (|D| up to ~300 here): a float32 reordering (folded weights, channels-last
+        # kernels) moves it by ~1e-5 of its scale, which depends on the CPU's kernels (an AMD EPYC: 2.4e-3 at
+        # |D| 272, 9e-6 of it, over the absolute 1e-3 this test had); a wrong fold moves it by whole units
+        scale = float(ref["D"].abs().max())
+        assert float((got["D"] - ref["D"]).abs().max()) <= 5e-5 * scale, name
 
 
 def test_bf16_is_close_where_supported(model):
