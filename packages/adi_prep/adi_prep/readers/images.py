@@ -9,12 +9,21 @@ import numpy as np
 
 from adi_prep.readers.errors import KittiFormatError, KittiMissingError
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
 
 def read_image(path: str | Path) -> np.ndarray:
     """Read a PNG -> (H, W, 3) uint8 RGB (colour) or (H, W) uint8 (grey); unreadable files raise."""
     path = Path(path)
     if not path.is_file():
         raise KittiMissingError(path, "image not found")
+    if _is_8bit_rgb_png(path):
+        # the camera images (KITTI's and the synthetic world's): decoded straight to RGB (libpng swaps the
+        # channels while decoding; a separate BGR -> RGB pass cost ~0.5 ms a KITTI frame), the same pixels
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR_RGB)
+        if img is None:
+            raise KittiFormatError(path, "cannot be decoded as an image")
+        return img
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise KittiFormatError(path, "cannot be decoded as an image")
@@ -25,6 +34,13 @@ def read_image(path: str | Path) -> np.ndarray:
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     return img
+
+
+def _is_8bit_rgb_png(path: Path) -> bool:
+    """Whether the file starts as a PNG whose IHDR says 8-bit RGB (bit depth 8, colour type 2)."""
+    with open(path, "rb") as fh:
+        head = fh.read(26)
+    return len(head) == 26 and head[:8] == _PNG_SIGNATURE and head[12:16] == b"IHDR" and head[24:26] == b"\x08\x02"
 
 
 def write_image(path: str | Path, image: np.ndarray) -> None:
@@ -41,7 +57,7 @@ def png_size(path: str | Path) -> tuple[int, int]:
     """(H, W) from a PNG header (no decoding); falls back to decoding for other files."""
     with open(path, "rb") as fh:
         head = fh.read(24)
-    if len(head) == 24 and head[:8] == b"\x89PNG\r\n\x1a\n":
+    if len(head) == 24 and head[:8] == _PNG_SIGNATURE:
         return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
     img = read_image(path)
     return img.shape[0], img.shape[1]
