@@ -122,10 +122,20 @@ def _fletcher32(data: np.ndarray) -> int:  # pragma: no cover
     while words:
         t = min(words, 360)
         words -= t
-        for _ in range(t):
-            sum1 = (sum1 + ((int(data[k]) << 8) | int(data[k + 1]))) & m32
-            sum2 = (sum2 + sum1) & m32
-            k += 2
+        # the block in closed form (sum1 += w_k, sum2 += sum1 for each word): sum2 gains t·sum1 + Σ (t - j)·w_j,
+        # integer reductions without a carried dependency (vectorised); int64 cannot overflow within a block,
+        # and the C code's uint32 wrap-around is arithmetic mod 2^32, so masking after the block is the same
+        s1 = 0
+        s2 = 0
+        for j in range(t):
+            w = (int(data[k + 2 * j]) << 8) | int(data[k + 2 * j + 1])
+            s1 += w
+            s2 += (t - j) * w
+        sum2 += t * sum1 + s2
+        sum1 += s1
+        k += 2 * t
+        sum1 &= m32
+        sum2 &= m32
         sum1 = (sum1 & 0xFFFF) + (sum1 >> 16)
         sum2 = (sum2 & 0xFFFF) + (sum2 >> 16)
     if n % 2:
