@@ -304,13 +304,18 @@ def assert_same_bits(a: np.ndarray, b: np.ndarray) -> None:
     np.testing.assert_array_equal(a.view(np.uint8), b.view(np.uint8))
 
 
-def test_moment_sums_and_normals_equal_the_sparse_products_bit_for_bit():
-    # a KITTI-size scan (64 x 4,000 rays, ~36,000 points in the 375 x 1242 image, ~450,000 pairs): the compiled
-    # pass adds in the sparse products' order, so the same float64 bits, and the same normals
+@pytest.fixture(scope="module")
+def kitti_projection() -> Projection:
+    """A KITTI-size scan: 64 x 4,000 rays, ~36,000 points in the 375 x 1242 image, ~450,000 window pairs."""
     T = np.eye(4)
     T[2, 3] = 1.73
     pts = scan(T, FakeDriveConfig(n_beams=64, n_azimuth=4000), np.random.default_rng(3))
-    proj = project_to_image(pts, kitti_P(1.0), 375, 1242)
+    return project_to_image(pts, kitti_P(1.0), 375, 1242)
+
+
+def test_moment_sums_and_normals_equal_the_sparse_products_bit_for_bit(kitti_projection):
+    # the compiled pass adds in the sparse products' order, so the same float64 bits, and the same normals
+    proj = kitti_projection
     prm = NormalParams()
     S_ref = sparse_moment_sums(proj, prm)
     assert len(proj) > 30_000 and S_ref[:, 0].sum() - len(proj) > 2 * 300_000  # pairs, counted twice
@@ -339,6 +344,176 @@ def test_moment_sums_equal_the_sparse_products_on_every_window(window):
     S_ref = sparse_moment_sums(proj, prm)
     assert (S_ref[:, 0].max() > 1) == (window != (1, 1))
     assert_same_bits(neighbour_moment_sums(proj, prm), S_ref)
+
+
+def numpy_symmetric_eig3(a00, a01, a02, a11, a12, a22):
+    """The all-numpy symmetric_eig3 of the previous release: the compiled halves' bit oracle."""
+    a00, a01, a02, a11, a12, a22 = (np.asarray(x, dtype=np.float64) for x in (a00, a01, a02, a11, a12, a22))
+    q = (a00 + a11 + a22) / 3.0
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p2 = b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1
+    p = np.sqrt(p2 / 6.0)
+    inv = 1.0 / np.where(p > 0, p, 1.0)
+    det = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02)) * inv**3
+    phi = np.arccos(np.clip(det / 2.0, -1.0, 1.0)) / 3.0
+    p2x = 2.0 * p
+    l2 = q + p2x * np.cos(phi)
+    l0 = q + p2x * np.cos(phi + 2.0 * np.pi / 3.0)
+    l1 = 3.0 * q - l0 - l2
+    d0, d1, d2 = a00 - l0, a11 - l0, a22 - l0
+    c01 = (a01 * a12 - a02 * d1, a02 * a01 - d0 * a12, d0 * d1 - a01 * a01)
+    c02 = (a01 * d2 - a02 * a12, a02 * a02 - d0 * d2, d0 * a12 - a01 * a02)
+    c12 = (d1 * d2 - a12 * a12, a12 * a02 - a01 * d2, a01 * a12 - d1 * a02)
+    n01 = c01[0] ** 2 + c01[1] ** 2 + c01[2] ** 2
+    n02 = c02[0] ** 2 + c02[1] ** 2 + c02[2] ** 2
+    n12 = c12[0] ** 2 + c12[1] ** 2 + c12[2] ** 2
+    use01 = (n01 >= n02) & (n01 >= n12)
+    use02 = ~use01 & (n02 >= n12)
+    n = np.where(use01, n01, np.where(use02, n02, n12))
+    inv_n = 1.0 / np.sqrt(np.where(n > 0, n, 1.0))
+    vec = np.empty((a00.shape[0], 3), dtype=np.float64)
+    for c in range(3):
+        vec[:, c] = np.where(use01, c01[c], np.where(use02, c02[c], c12[c])) * inv_n
+    return l0, l1, l2, vec
+
+
+def numpy_normals_from_moment_sums(S: np.ndarray, params: NormalParams) -> tuple[np.ndarray, np.ndarray]:
+    """The all-numpy normals_from_moment_sums of the previous release (with numpy_symmetric_eig3)."""
+    K = S.shape[0]
+    valid = S[:, 0] >= params.min_points
+    sel = np.flatnonzero(valid)
+    St = S.T.take(sel, axis=1)
+    inv_c = 1.0 / St[0]
+    mu = St[1:4] * inv_c
+    pairs = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+    cov = [St[4 + k] * inv_c - mu[i] * mu[j] for k, (i, j) in enumerate(pairs)]
+    l0, l1, l2, vec_s = numpy_symmetric_eig3(*cov)
+    ok = (l2 > 0) & (l1 >= params.min_planarity * l2) & (l0 <= params.max_curvature * np.maximum(l1, 1e-30))
+    valid[sel[~ok]] = False
+    out = np.zeros((K, 3), dtype=np.float32)
+    good = np.flatnonzero(ok)
+    out[sel.take(good)] = vec_s.take(good, axis=0)
+    return out, valid
+
+
+def numpy_camera_normals_image(proj, n_velo, valid, T_cam_velo, dtype):
+    """The all-numpy tail of normals_image of the previous release: rotation, facing test, scatter."""
+    R = T_cam_velo[:3, :3].astype(np.float32)
+    t = T_cam_velo[:3, 3].astype(np.float32)
+    sel = np.flatnonzero(valid)
+    n_v = n_velo.take(sel, axis=0)
+    x_v = proj.xyz.take(sel, axis=0)
+    n_cam = np.empty_like(n_v)
+    dot = np.zeros(sel.shape[0], dtype=np.float32)
+    for r in range(3):
+        n_cam[:, r] = n_v[:, 0] * R[r, 0] + n_v[:, 1] * R[r, 1] + n_v[:, 2] * R[r, 2]
+        dot += n_cam[:, r] * (x_v[:, 0] * R[r, 0] + x_v[:, 1] * R[r, 1] + x_v[:, 2] * R[r, 2] + t[r])
+    n_cam *= np.where(dot > 0, np.float32(-1.0), np.float32(1.0))[:, None]
+    H, W = proj.height, proj.width
+    lin = proj.v.take(sel).astype(np.intp) * W + proj.u.take(sel)
+    img = np.zeros((H * W, 3), dtype=dtype)
+    img[lin] = n_cam.astype(dtype, copy=False)
+    mask = np.zeros(H * W, dtype=bool)
+    mask[lin] = True
+    return img.reshape(H, W, 3), mask.reshape(H, W)
+
+
+def moments_of(point_sets) -> np.ndarray:
+    """(n, 10) sums [1, x, y, z, xx, xy, xz, yy, yz, zz] over float32 point sets, as neighbour_moment_sums'."""
+    S = np.zeros((len(point_sets), 10))
+    for k, pts in enumerate(point_sets):
+        X = np.asarray(pts, dtype=np.float32).astype(np.float64).reshape(-1, 3)
+        F = np.concatenate([np.ones((len(X), 1)), X, X[:, [0, 0, 0, 1, 1, 2]] * X[:, [0, 1, 2, 1, 2, 2]]], axis=1)
+        S[k] = F.sum(axis=0)
+    return S
+
+
+def degenerate_point_sets() -> list:
+    """Point sets the acceptance tests and the eigen solution must get right: duplicates, lines, planes, noise."""
+    rng = np.random.default_rng(5)
+    sets = [
+        [(10.0, 2.0, -1.7)] * 5,  # duplicated points: covariance 0 (or round-off)
+        [(0.0, 0.0, 0.0)] * 4,  # exactly zero covariance
+        [(10.0, 0.1 * j, -1.7) for j in range(6)],  # collinear along y
+        [(10.0 + 0.1 * j, 0.1 * j, 0.05 * j) for j in range(5)],  # collinear, oblique
+        [(10.0, 0.1 * i, 0.1 * j) for i in range(3) for j in range(3)],  # a plane x = 10, square grid: l1 = l2
+        [(10.0 + 0.1 * i, 0.1 * j, -1.7) for i in range(4) for j in range(2)],  # a plane z = -1.7
+        [(5.0, 0.0, 0.0)] * 3,  # too few points
+        [(5.0, 0.0, 0.0), (5.0, 0.0, 0.0), (5.1, 0.0, 0.0), (5.1, 0.0, 0.0)],  # two duplicated points
+        [(80.0, 3.0, 1.0), (80.0, 3.0, 1.0), (80.0, 3.0, 1.0), (80.0, 3.0, 1.0 + 1e-5)],  # cancellation at 80 m
+    ]
+    sets += [rng.normal([10, 0, -1.7], [0.3, 0.3, s], (n, 3)) for n, s in ((4, 0.0), (8, 0.01), (20, 0.3), (50, 1e-4))]
+    return sets
+
+
+def eig3_cases() -> np.ndarray:
+    """(n, 6) symmetric matrices' entries [a00, a01, a02, a11, a12, a22]: random, diagonal, repeated, zero, NaN, inf."""
+    rng = np.random.default_rng(0)
+    A = rng.standard_normal((200, 3, 3))
+    A = A @ A.transpose(0, 2, 1)
+    rand = A[:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]]
+    special = [
+        [3.0, 0, 0, 1, 0, 2],
+        [1.0, 0, 0, 1, 0, 5],
+        [2.0, 1, 0, 2, 0, 0],
+        [0.0, 0, 0, 0, 0, 0],
+        [-0.0, -0.0, 0, -0.0, 0, -0.0],
+        [1.0, 0, 0, 1, 0, 1],  # a multiple of I: p = 0
+        [1.0, 1, 1, 1, 1, 1],  # rank 1
+        [1e-300, 0, 0, 1e-300, 0, 2e-300],  # underflowing squares
+        [np.nan, 0, 0, 1, 0, 1],
+        [np.inf, 0, 0, 1, 0, 1],
+        [1.0, np.inf, 0, 1, 0, 1],
+    ]
+    return np.concatenate([rand, np.asarray(special)])
+
+
+def test_eig3_has_the_bits_of_the_numpy_formulation(kitti_projection):
+    # on random, degenerate and non-finite matrices and on the covariances of a KITTI-size frame
+    S = neighbour_moment_sums(kitti_projection, NormalParams())
+    St = S.T / S[:, 0]
+    cov = np.stack(
+        [
+            St[4 + k] - St[1 + i] * St[1 + j]
+            for k, (i, j) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))
+        ],
+        1,
+    )
+    for a in (eig3_cases(), cov, np.zeros((0, 6))):
+        with np.errstate(all="ignore"):
+            got, ref = symmetric_eig3(*a.T), numpy_symmetric_eig3(*a.T)
+        for x, y in zip(got, ref, strict=True):
+            assert_same_bits(x, y)
+            assert x.flags.c_contiguous
+
+
+def test_normals_have_the_bits_of_the_numpy_formulation(kitti_projection):
+    # the compiled halves around numpy's power, arccos and cos: the same normals and masks, to the bit, on a
+    # KITTI-size frame and on degenerate neighbourhoods (duplicated, collinear, planar points, too few points)
+    prm = NormalParams()
+    S_frame = neighbour_moment_sums(kitti_projection, prm)
+    outcomes = []
+    for S in (S_frame, moments_of(degenerate_point_sets()), np.zeros((0, 10))):
+        n, valid = normals_from_moment_sums(S, prm)
+        n_ref, valid_ref = numpy_normals_from_moment_sums(S, prm)
+        assert_same_bits(n, n_ref)
+        assert_same_bits(valid, valid_ref)
+        outcomes.append(valid)
+    assert 10_000 < outcomes[0].sum() < len(S_frame)
+    # the planes and the flat noisy sets pass; the duplicates, lines, too few points and isotropic noise do not
+    assert np.flatnonzero(outcomes[1]).tolist() == [4, 5, 9, 10, 12]
+    for p in (NormalParams(min_points=1, min_planarity=0.0, max_curvature=1.0), NormalParams(min_points=8)):
+        S = moments_of(degenerate_point_sets())
+        assert_same_bits(normals_from_moment_sums(S, p)[0], numpy_normals_from_moment_sums(S, p)[0])
+    # the camera-frame image: rotation, facing test and scatter, float16 (the cache's) and float32
+    n_velo, valid = point_normals(kitti_projection, prm)
+    for dtype in (np.float16, np.float32):
+        img, mask = normals_image(kitti_projection, T_cam_velo(), prm, dtype=dtype)
+        img_ref, mask_ref = numpy_camera_normals_image(kitti_projection, n_velo, valid, T_cam_velo(), dtype)
+        assert_same_bits(img, img_ref)
+        assert_same_bits(mask, mask_ref)
+    assert mask.sum() > 10_000
 
 
 def test_normals_of_a_hand_made_plane_and_a_line():

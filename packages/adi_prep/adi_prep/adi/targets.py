@@ -21,6 +21,14 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from adi_prep.adi._eig3 import (
+    accepted_normals,
+    camera_normals,
+    eig3_first_half,
+    eig3_second_half,
+    moment_covariances,
+    scatter_pixels,
+)
 from adi_prep.adi._kernels import window_moment_sums
 from adi_prep.geometry.projection import Projection
 from adi_prep.geometry.transforms import as_homogeneous
@@ -54,42 +62,30 @@ def symmetric_eig3(a00, a01, a02, a11, a12, a22) -> tuple[np.ndarray, np.ndarray
     """Eigenvalues (ascending l0 <= l1 <= l2) and the unit eigenvector of l0 of stacked symmetric 3x3 matrices.
 
     Closed-form trigonometric solution (Smith 1961); the eigenvector is the largest cross product of two rows
-    of A - l0·I.  Inputs are (K,) arrays of the six distinct entries (computed in float64).  Written out component
-    by component (no stacked (K, 3, 3) temporaries, no np.cross): about three times faster than the stacked form.
+    of A - l0·I.  Inputs are (K,) arrays of the six distinct entries (computed in float64).  Compiled halves
+    (:mod:`adi_prep.adi._eig3`) around numpy's ``inv ** 3``, ``arccos`` and ``cos`` (:func:`_eig3_cosines`).
     """
-    a00, a01, a02, a11, a12, a22 = (np.asarray(x, dtype=np.float64) for x in (a00, a01, a02, a11, a12, a22))
-    q = (a00 + a11 + a22) / 3.0
-    p1 = a01 * a01 + a02 * a02 + a12 * a12
-    b00, b11, b22 = a00 - q, a11 - q, a22 - q
-    p2 = b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1
-    p = np.sqrt(p2 / 6.0)
-    inv = 1.0 / np.where(p > 0, p, 1.0)
-    # det(B / p) / 2 with B = A - q·I
-    det = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02)) * inv**3
-    phi = np.arccos(np.clip(det / 2.0, -1.0, 1.0)) / 3.0
-    p2x = 2.0 * p
-    l2 = q + p2x * np.cos(phi)
-    l0 = q + p2x * np.cos(phi + 2.0 * np.pi / 3.0)
-    l1 = 3.0 * q - l0 - l2
-    # rows of A - l0·I: r0 = (d0, a01, a02), r1 = (a01, d1, a12), r2 = (a02, a12, d2)
-    d0, d1, d2 = a00 - l0, a11 - l0, a22 - l0
-    c01 = (a01 * a12 - a02 * d1, a02 * a01 - d0 * a12, d0 * d1 - a01 * a01)  # r0 x r1
-    c02 = (a01 * d2 - a02 * a12, a02 * a02 - d0 * d2, d0 * a12 - a01 * a02)  # r0 x r2
-    c12 = (d1 * d2 - a12 * a12, a12 * a02 - a01 * d2, a01 * a12 - d1 * a02)  # r1 x r2
-    n01 = c01[0] ** 2 + c01[1] ** 2 + c01[2] ** 2
-    n02 = c02[0] ** 2 + c02[1] ** 2 + c02[2] ** 2
-    n12 = c12[0] ** 2 + c12[1] ** 2 + c12[2] ** 2
-    use01 = (n01 >= n02) & (n01 >= n12)  # first largest, as argmax
-    use02 = ~use01 & (n02 >= n12)
-    n = np.where(use01, n01, np.where(use02, n02, n12))
-    inv_n = 1.0 / np.sqrt(np.where(n > 0, n, 1.0))
-    vec = np.empty((a00.shape[0], 3), dtype=np.float64)
-    for c in range(3):
-        vec[:, c] = np.where(use01, c01[c], np.where(use02, c02[c], c12[c])) * inv_n
-    return l0, l1, l2, vec
+    a = np.stack([np.asarray(x, dtype=np.float64).reshape(-1) for x in (a00, a01, a02, a11, a12, a22)])
+    h, cos_phi, cos_phi3 = _eig3_cosines(a)
+    lam, vec = eig3_second_half(a, h, cos_phi, cos_phi3)
+    return lam[0], lam[1], lam[2], vec
 
 
-_MOMENTS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+def _eig3_cosines(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Smith's (4, k) [q, p, det(B), 1/p] of the (6, k) entries and cos(φ), cos(φ + 2π/3): the transcendental part.
+
+    numpy on whole arrays, as the former all-numpy formulation: ``det = det_b * inv**3`` (np.power),
+    ``phi = np.arccos(np.clip(det / 2.0, -1.0, 1.0)) / 3.0``, ``np.cos(phi)``, ``np.cos(phi + 2.0 * np.pi / 3.0)``
+    (numpy's SIMD routines need not match numba's libm bit for bit, so these stay numpy calls).
+    """
+    h = eig3_first_half(a)
+    det = h[2] * h[3] ** 3
+    det /= 2.0
+    phi = np.arccos(np.clip(det, -1.0, 1.0, out=det), out=det)
+    phi /= 3.0
+    cos_phi = np.cos(phi)
+    phi += 2.0 * np.pi / 3.0
+    return h, cos_phi, np.cos(phi, out=phi)
 
 
 def neighbour_moment_sums(proj: Projection, params: NormalParams | None = None) -> np.ndarray:
@@ -128,19 +124,12 @@ def point_normals(proj: Projection, params: NormalParams | None = None) -> tuple
 def normals_from_moment_sums(S: np.ndarray, params: NormalParams) -> tuple[np.ndarray, np.ndarray]:
     """The normals (K, 3) float32 and validity mask of :func:`point_normals` from the (K, 10) moment sums."""
     K = S.shape[0]
-    cnt = S[:, 0]
-    valid = cnt >= params.min_points
+    valid = S[:, 0] >= params.min_points
     sel = np.flatnonzero(valid)
-    St = S.T.take(sel, axis=1)  # (10, k): contiguous rows for the element-wise steps
-    inv_c = 1.0 / St[0]
-    mu = St[1:4] * inv_c
-    cov = [St[4 + k] * inv_c - mu[i] * mu[j] for k, (i, j) in enumerate(_MOMENTS)]
-    l0, l1, l2, vec_s = symmetric_eig3(*cov)
-    ok = (l2 > 0) & (l1 >= params.min_planarity * l2) & (l0 <= params.max_curvature * np.maximum(l1, 1e-30))
-    valid[sel[~ok]] = False
+    cov = moment_covariances(S, sel)  # E[X Xᵀ] - μ μᵀ in float64
+    h, cos_phi, cos_phi3 = _eig3_cosines(cov)
     out = np.zeros((K, 3), dtype=np.float32)
-    good = np.flatnonzero(ok)
-    out[sel.take(good)] = vec_s.take(good, axis=0)
+    accepted_normals(cov, h, cos_phi, cos_phi3, sel, params.min_planarity, params.max_curvature, out, valid)
     return out, valid
 
 
@@ -198,24 +187,24 @@ def normals_image(
     ``dtype=np.float16`` (the cache's) scatters the K normals straight into a half-size image.
     """
     n_velo, valid = point_normals(proj, params)
+    return camera_normals_image(proj, n_velo, valid, T_cam_velo, dtype=dtype)
+
+
+def camera_normals_image(
+    proj: Projection, n_velo: np.ndarray, valid: np.ndarray, T_cam_velo: np.ndarray, dtype=np.float32
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`normals_image` from the (K, 3) velodyne-frame normals and mask of :func:`point_normals`."""
     T = as_homogeneous(T_cam_velo)
-    R = T[:3, :3].astype(np.float32)
-    t = T[:3, 3].astype(np.float32)
+    R = np.ascontiguousarray(T[:3, :3], dtype=np.float32)
+    t = np.ascontiguousarray(T[:3, 3], dtype=np.float32)
     sel = np.flatnonzero(valid)
-    n_v = n_velo.take(sel, axis=0)
-    x_v = proj.xyz.take(sel, axis=0)
-    n_cam = np.empty_like(n_v)
-    dot = np.zeros(sel.shape[0], dtype=np.float32)
-    for r in range(3):  # explicit multiply-adds on the valid points only (no BLAS threads for a 3x3 product)
-        n_cam[:, r] = n_v[:, 0] * R[r, 0] + n_v[:, 1] * R[r, 1] + n_v[:, 2] * R[r, 2]
-        dot += n_cam[:, r] * (x_v[:, 0] * R[r, 0] + x_v[:, 1] * R[r, 1] + x_v[:, 2] * R[r, 2] + t[r])
-    n_cam *= np.where(dot > 0, np.float32(-1.0), np.float32(1.0))[:, None]  # face the camera: n · p < 0
+    # float32 multiply-adds on the valid points only, turned toward the camera (compiled, the same bits as numpy)
+    n_cam = camera_normals(n_velo, np.ascontiguousarray(proj.xyz), sel, R, t).astype(dtype, copy=False)
     H, W = proj.height, proj.width
-    lin = proj.v.take(sel).astype(np.intp) * W + proj.u.take(sel)
     img = np.zeros((H * W, 3), dtype=dtype)
-    img[lin] = n_cam.astype(dtype, copy=False)
     mask = np.zeros(H * W, dtype=bool)
-    mask[lin] = True
+    bits = np.dtype(f"u{img.itemsize}")  # the scatter copies bits: numba has no float16
+    scatter_pixels(img.view(bits), mask, proj.u, proj.v, W, sel, n_cam.view(bits))
     return img.reshape(H, W, 3), mask.reshape(H, W)
 
 
