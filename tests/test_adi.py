@@ -30,6 +30,7 @@ from adi_prep.adi import (
 from adi_prep.adi.formula import index_workspace, window_pairs, window_pairs_by_point
 from adi_prep.adi.plard import idw_fill, plard_window_adi
 from adi_prep.adi.targets import (
+    camera_normals_image,
     neighbour_moment_sums,
     normals_from_moment_sums,
     point_normals_reference,
@@ -444,6 +445,7 @@ def degenerate_point_sets() -> list:
         [(80.0, 3.0, 1.0), (80.0, 3.0, 1.0), (80.0, 3.0, 1.0), (80.0, 3.0, 1.0 + 1e-5)],  # cancellation at 80 m
     ]
     sets += [rng.normal([10, 0, -1.7], [0.3, 0.3, s], (n, 3)) for n, s in ((4, 0.0), (8, 0.01), (20, 0.3), (50, 1e-4))]
+    sets.append(rng.normal(0.0, 1e-16, (20, 3)))  # eigenvalues ~1e-32: accepted by the floor max(l1, 1e-30)
     return sets
 
 
@@ -502,7 +504,7 @@ def test_normals_have_the_bits_of_the_numpy_formulation(kitti_projection):
         outcomes.append(valid)
     assert 10_000 < outcomes[0].sum() < len(S_frame)
     # the planes and the flat noisy sets pass; the duplicates, lines, too few points and isotropic noise do not
-    assert np.flatnonzero(outcomes[1]).tolist() == [4, 5, 9, 10, 12]
+    assert np.flatnonzero(outcomes[1]).tolist() == [4, 5, 9, 10, 12, 13]
     for p in (NormalParams(min_points=1, min_planarity=0.0, max_curvature=1.0), NormalParams(min_points=8)):
         S = moments_of(degenerate_point_sets())
         assert_same_bits(normals_from_moment_sums(S, p)[0], numpy_normals_from_moment_sums(S, p)[0])
@@ -514,6 +516,17 @@ def test_normals_have_the_bits_of_the_numpy_formulation(kitti_projection):
         assert_same_bits(img, img_ref)
         assert_same_bits(mask, mask_ref)
     assert mask.sum() > 10_000
+    # grazing incidence: normals perpendicular to the viewing ray, where float32 rounding decides the facing sign
+    rng = np.random.default_rng(2)
+    T = T_cam_velo()
+    sel = np.flatnonzero(valid)
+    x_cam = kitti_projection.xyz[sel].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    n_cam = np.cross(x_cam, rng.standard_normal(x_cam.shape))
+    n_graze = np.zeros_like(n_velo)
+    n_graze[sel] = n_cam @ T[:3, :3] / np.linalg.norm(n_cam, axis=1, keepdims=True)  # back into the velodyne frame
+    img, _ = camera_normals_image(kitti_projection, n_graze, valid, T, dtype=np.float32)
+    img_ref, _ = numpy_camera_normals_image(kitti_projection, n_graze, valid, T, np.float32)
+    assert_same_bits(img, img_ref)
 
 
 def test_normals_of_a_hand_made_plane_and_a_line():

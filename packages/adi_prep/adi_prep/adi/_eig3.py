@@ -142,16 +142,19 @@ def camera_normals(n_velo: np.ndarray, xyz: np.ndarray, sel: np.ndarray, R: np.n
     0 + n_cam[0]·x_cam[0] + ... left to right with x_cam[r] = ((x0·R[r,0] + x1·R[r,1]) + x2·R[r,2]) + t[r].
     """
     out = np.empty((sel.shape[0], 3), dtype=np.float32)
-    for j in range(sel.shape[0]):
+    r00, r01, r02, r10, r11, r12 = R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2]
+    r20, r21, r22, t0, t1, t2 = R[2, 0], R[2, 1], R[2, 2], t[0], t[1], t[2]
+    for j in range(sel.shape[0]):  # written out (no loop over r): twice as fast
         s = sel[j]
-        dot = np.float32(0.0)
-        for r in range(3):
-            nr = n_velo[s, 0] * R[r, 0] + n_velo[s, 1] * R[r, 1] + n_velo[s, 2] * R[r, 2]
-            out[j, r] = nr
-            dot += nr * (xyz[s, 0] * R[r, 0] + xyz[s, 1] * R[r, 1] + xyz[s, 2] * R[r, 2] + t[r])
+        n0, n1, n2, x0, x1, x2 = n_velo[s, 0], n_velo[s, 1], n_velo[s, 2], xyz[s, 0], xyz[s, 1], xyz[s, 2]
+        m0 = n0 * r00 + n1 * r01 + n2 * r02
+        m1 = n0 * r10 + n1 * r11 + n2 * r12
+        m2 = n0 * r20 + n1 * r21 + n2 * r22
+        dot = np.float32(0.0) + m0 * (x0 * r00 + x1 * r01 + x2 * r02 + t0)  # numpy's dot = zeros, then +=
+        dot += m1 * (x0 * r10 + x1 * r11 + x2 * r12 + t1)
+        dot += m2 * (x0 * r20 + x1 * r21 + x2 * r22 + t2)
         sign = np.float32(-1.0) if dot > 0 else np.float32(1.0)  # face the camera: n · p < 0
-        for r in range(3):
-            out[j, r] *= sign
+        out[j, 0], out[j, 1], out[j, 2] = m0 * sign, m1 * sign, m2 * sign
     return out
 
 
