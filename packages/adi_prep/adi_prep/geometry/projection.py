@@ -9,11 +9,15 @@ Choices and their effect:
   pixel centres at integer coordinates.  A point is inside the image when 0 <= u < W and 0 <= v < H after
   rounding (sub-pixel positions in [-0.5, W-0.5)).  Truncation instead would shift the whole point cloud by
   half a pixel to the upper left.
-- One point per pixel, nearest to the camera (smallest w) wins: a z-buffer done by sorting packed int64 keys
-  (pixel index, float32 bits of w, input index); positive float32 bit patterns order like the values, so the
-  first key of each pixel is its nearest point, ties broken by the input order (deterministic).  Keeping the nearest
-  point keeps the visible surface; the far points that fall on the same pixel (occluded, or a finer
+- One point per pixel, nearest to the camera (smallest w) wins: the order of packed int64 keys (pixel index,
+  float32 bits of w, input index, :func:`zbuffer_nearest`); positive float32 bit patterns order like the values,
+  so the first key of each pixel is its nearest point, ties broken by the input order (deterministic).  Keeping
+  the nearest point keeps the visible surface; the far points that fall on the same pixel (occluded, or a finer
   horizontal sampling than the pixel grid: the HDL-64 gives ~0.09 deg per point, ~1.1 px at f = 721) are lost.
+- Computation: :func:`project_to_image` and :func:`merge_projections` run compiled loops (``_kernels``, numba):
+  one pass over the points with the same float32 operations as the former numpy code, and the z-buffer as a
+  per-pixel running minimum of the same keys, read out in pixel order: the same bits as the numpy code and the
+  key sort (tests/test_geometry.py keeps both as the oracle), ~3x faster on a KITTI frame.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from adi_prep.geometry import _kernels
 from adi_prep.geometry.transforms import as_homogeneous
 
 DEFAULT_MIN_DEPTH = 0.1  # m: in front of the camera
@@ -87,11 +92,7 @@ def zbuffer_nearest(linear: np.ndarray, depth: np.ndarray) -> np.ndarray:
         return np.zeros(0, dtype=np.int64)
     if np.any(depth < 0):
         raise ValueError("z-buffer depths must be >= 0")
-    lin_bits = max(1, int(linear.max()).bit_length())
-    idx_bits = max(1, (n - 1).bit_length())
-    drop = max(0, lin_bits + idx_bits + 31 - 63)
-    if drop > 31:
-        raise ValueError(f"z-buffer of {n} points over {int(linear.max()) + 1} pixels does not fit 64-bit keys")
+    _, idx_bits, drop = _key_layout(int(linear.max()), n)
     depth_bits = 31 - drop
     dbits = depth.view(np.int32).astype(np.int64) >> drop
     key = (linear << (depth_bits + idx_bits)) | (dbits << idx_bits) | np.arange(n, dtype=np.int64)
@@ -100,6 +101,34 @@ def zbuffer_nearest(linear: np.ndarray, depth: np.ndarray) -> np.ndarray:
     first = np.ones(n, dtype=bool)
     first[1:] = lin_sorted[1:] != lin_sorted[:-1]
     return key[first] & ((1 << idx_bits) - 1)
+
+
+def _key_layout(lin_max: int, n: int) -> tuple[int, int, int]:
+    """(pixel bits, index bits, dropped depth bits) of zbuffer_nearest's 63-bit keys for n points, pixels <= lin_max."""
+    lin_bits = max(1, lin_max.bit_length())
+    idx_bits = max(1, (n - 1).bit_length())
+    drop = max(0, lin_bits + idx_bits + 31 - 63)
+    if drop > 31:
+        raise ValueError(f"z-buffer of {n} points over {lin_max + 1} pixels does not fit 64-bit keys")
+    return lin_bits, idx_bits, drop
+
+
+def _nearest_rows(rows: tuple, key: np.ndarray, width: int, lin_max: int) -> tuple:
+    """(u, v, xyz, depth, index) of ``rows`` at zbuffer_nearest(v * W + u, key), without the sort.
+
+    For int32 u, v with 0 <= v * W + u <= lin_max: the compiled per-pixel minimum of the same keys (same winners,
+    same order, _kernels.nearest_rows); key bit patterns with the sign bit set (negative depths, -0.0) go to
+    zbuffer_nearest itself, which raises or orders them as before.
+    """
+    u, v, xyz, depth, index = rows
+    n = u.shape[0]
+    if 0 < n < 2**31:  # (the kernel's per-pixel winners are int32)
+        bits = np.ascontiguousarray(key, dtype=np.float32).view(np.int32)
+        ok, *out = _kernels.nearest_rows(rows, bits, _key_layout(lin_max, n)[2], width, lin_max + 1)
+        if ok:
+            return tuple(out)
+    win = zbuffer_nearest(v.astype(np.int64) * width + u, key)
+    return u.take(win), v.take(win), xyz.take(win, axis=0), depth.take(win), index.take(win)
 
 
 def project_to_image(
@@ -121,79 +150,23 @@ def project_to_image(
     pts = np.asarray(points_velo)
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise ValueError(f"expected (N, 3) or (N, 4) points, got shape {pts.shape}")
+    if nearest_by not in ("depth", "range"):
+        raise ValueError(f"nearest_by must be 'depth' or 'range', got {nearest_by!r}")
     xyz = pts[:, :3].astype(np.float32, copy=False)
     P = np.asarray(P_velo_to_img, dtype=np.float64).reshape(3, 4)
     T = np.eye(4) if T_t_s is None else as_homogeneous(T_t_s)
     M = (P @ T).astype(np.float32)  # registration folded into the projection
-    # Explicit multiply-adds, no BLAS call (OpenBLAS threads on a 3x3 product cost more than they save, and badly
-    # so on a busy machine).  The depth row first, straight from the strided columns: only the points in front of
-    # the camera (about half a 360-degree scan) go on, gathered as whole rows (one take of 12-16-byte rows is
-    # cheaper than three strided column takes); then the column test, and the row only for the points inside
-    # the image's columns (about half of the front points).
-    w_all = _affine_row((xyz[:, 0], xyz[:, 1], xyz[:, 2]), M[2])
-    front = np.flatnonzero(w_all > np.float32(min_depth))
-    # (take of whole rows of a contiguous float32 array: a strided (N, 3) view would make take slow)
+    # One compiled pass over the points: the float32 rows w, x, y of M·[p, 1], the front and inside tests
+    # without division (-0.5 w <= x < (W - 0.5) w: the rounded u in [0, W), the same for y), the rounded
+    # pixel, clipped for the float32 rounding at the borders (see _kernels.project_candidates).
     src = pts if pts.dtype == np.float32 and pts.flags.c_contiguous else np.ascontiguousarray(xyz)
-    rows = src.take(front, axis=0)
-    cols = (rows[:, 0], rows[:, 1], rows[:, 2])
-    w = w_all.take(front)
-    x = _affine_row(cols, M[0])
-    # Inside test without division: -0.5 w <= x < (W - 0.5) w (the rounded u in [0, W)), the same for y.
-    hw = np.float32(0.5) * w
-    in_u = np.flatnonzero((x >= -hw) & (x < np.float32(width) * w - hw))
-    rows = rows.take(in_u, axis=0)
-    w, hw, x = w.take(in_u), hw.take(in_u), x.take(in_u)
-    y = _affine_row((rows[:, 0], rows[:, 1], rows[:, 2]), M[1])
-    keep_f = np.flatnonzero((y >= -hw) & (y < np.float32(height) * w - hw))
-    keep = front.take(in_u.take(keep_f))
-    depth = w.take(keep_f)
-    inv_w = np.float32(1.0) / depth
-    u = np.floor(x.take(keep_f) * inv_w + np.float32(0.5)).astype(np.int32)
-    v = np.floor(y.take(keep_f) * inv_w + np.float32(0.5)).astype(np.int32)
-    # float32 rounding at the borders: clip the few that land one past the edge.
-    np.clip(u, 0, width - 1, out=u)
-    np.clip(v, 0, height - 1, out=v)
-    if nearest_by == "depth":
-        win = zbuffer_nearest(v.astype(np.int64) * width + u, depth)
-        sel = keep.take(win)
-        xyz_t = _rigid_small(T, src.take(sel, axis=0))
-    elif nearest_by == "range":
-        xyz_all = _rigid_small(T, src.take(keep, axis=0))
-        win = zbuffer_nearest(v.astype(np.int64) * width + u, np.sqrt((xyz_all * xyz_all).sum(axis=1)))
-        sel = keep.take(win)
-        xyz_t = xyz_all.take(win, axis=0)
-    else:
-        raise ValueError(f"nearest_by must be 'depth' or 'range', got {nearest_by!r}")
-    return Projection(
-        u=u.take(win),
-        v=v.take(win),
-        xyz=np.ascontiguousarray(xyz_t, dtype=np.float32),
-        depth=depth.take(win),
-        index=sel.astype(np.int64),
-        height=int(height),
-        width=int(width),
-    )
-
-
-def _affine_row(cols, m: np.ndarray) -> np.ndarray:
-    """m[0]·x + m[1]·y + m[2]·z + m[3] over three float32 coordinate rows (a (3, N) array or 3 arrays)."""
-    out = cols[0] * np.float32(m[0])
-    tmp = cols[1] * np.float32(m[1])
-    out += tmp
-    np.multiply(cols[2], np.float32(m[2]), out=tmp)
-    out += tmp
-    out += np.float32(m[3])
-    return out
-
-
-def _rigid_small(T: np.ndarray, xyz: np.ndarray) -> np.ndarray:
-    """R·x + t for (K, >=3) float32 points (extra columns ignored) with explicit multiply-adds (no BLAS threads)."""
-    R = T[:3, :3].astype(np.float32)
-    t = T[:3, 3].astype(np.float32)
-    out = np.empty((xyz.shape[0], 3), dtype=np.float32)
-    for r in range(3):
-        out[:, r] = xyz[:, 0] * R[r, 0] + xyz[:, 1] * R[r, 1] + xyz[:, 2] * R[r, 2] + t[r]
-    return out
+    R, t = T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32)
+    *cand, lin_max = _kernels.project_candidates(src, M, R, t, np.float32(min_depth), (int(height), int(width)))
+    xyz_c, depth = cand[2], cand[3]
+    # the z-buffer on w, or on the range |R·p + t| (numpy's row sum as before: its add order is numpy's)
+    key = depth if nearest_by == "depth" else np.sqrt((xyz_c * xyz_c).sum(axis=1))
+    u, v, xyz_t, depth, index = _nearest_rows(tuple(cand), key, width, lin_max)
+    return Projection(u=u, v=v, xyz=xyz_t, depth=depth, index=index, height=int(height), width=int(width))
 
 
 def merge_projections(projections: list[Projection]) -> Projection:
@@ -201,18 +174,14 @@ def merge_projections(projections: list[Projection]) -> Projection:
     if not projections:
         raise ValueError("no projections to merge")
     H, W = projections[0].height, projections[0].width
-    u = np.concatenate([p.u for p in projections])
-    v = np.concatenate([p.v for p in projections])
-    depth = np.concatenate([p.depth for p in projections])
-    xyz = np.concatenate([p.xyz for p in projections])
-    index = np.concatenate([p.index for p in projections])
-    win = zbuffer_nearest(v.astype(np.int64) * W + u, depth)
-    return Projection(
-        u=u.take(win),
-        v=v.take(win),
-        xyz=xyz.take(win, axis=0),
-        depth=depth.take(win),
-        index=index.take(win),
-        height=H,
-        width=W,
-    )
+    cat = tuple(np.concatenate([getattr(p, f) for p in projections]) for f in ("u", "v", "xyz", "depth", "index"))
+    u, v, xyz, depth, index = cat
+    n = u.shape[0]
+    rows_ok = u.dtype == v.dtype == np.int32 and v.shape == depth.shape == index.shape == (n,) and xyz.shape == (n, 3)
+    lo, hi = _kernels.linear_range(u, v, W) if rows_ok else (-1, -1)
+    if 0 <= lo and hi < H * W:  # pixels of the image: the compiled z-buffer
+        u, v, xyz, depth, index = _nearest_rows(cat, depth, W, hi)
+    else:  # hand-made projections: the sorted keys
+        win = zbuffer_nearest(v.astype(np.int64) * W + u, depth)
+        u, v, xyz, depth, index = u.take(win), v.take(win), xyz.take(win, axis=0), depth.take(win), index.take(win)
+    return Projection(u=u, v=v, xyz=xyz, depth=depth, index=index, height=H, width=W)
