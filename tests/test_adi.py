@@ -183,6 +183,20 @@ def test_compiled_adi_has_the_bits_of_the_pair_formulation(street_scan, params):
     assert adi_values(proj, params, workspace=ws).tobytes() == fast.tobytes()
 
 
+def test_compiled_adi_with_more_points_than_uint16_indices():
+    # over 65,534 points the index image is int32 (empty -1) instead of uint16 (empty 65535): the same bits
+    rng = np.random.default_rng(11)
+    H, W, n = 375, 1242, 70_000
+    lin = np.sort(rng.choice(H * W, n, replace=False))
+    # a rough ground plane: neighbours in the window are 3-D neighbours too (most points get a V)
+    xyz = np.stack([10 + 0.02 * (lin // W), 0.02 * (lin % W), rng.normal(-1.5, 0.05, n)], 1)
+    proj = hand_projection(np.stack([lin % W, lin // W], 1), xyz, H=H, W=W)
+    ws = index_workspace(H, W, 15, 5)
+    fast = adi_values(proj, AdiParams(), workspace=ws)
+    assert fast.tobytes() == _adi_values_by_pairs(proj, AdiParams()).tobytes()
+    assert np.all(ws == -1) and np.count_nonzero(fast) > n // 2
+
+
 # ---- 3 channels --------------------------------------------------------------------------------------------------
 def test_temporal_channels_and_standard(street_scan):
     P = kitti_P(0.5)

@@ -273,24 +273,32 @@ def adi_values(proj: Projection, params: AdiParams | None = None, workspace: np.
     Wp = proj.width + 2 * rx
     v0 = int(proj.v.min())
     size = (int(proj.v.max()) - v0 + 1 + 2 * ry) * Wp
+    # uint16 indices (empty 65535) when they fit: the 37 passes over the image move half the memory
+    dt, empty = (np.uint16, 65535) if K < 65535 else (np.int32, -1)
     if workspace is not None and workspace.dtype == np.int32 and workspace.ndim == 1 and workspace.shape[0] >= size:
-        index_img = workspace[:size]
+        index_img = workspace.view(dt)[:size]  # all -1 int32 = all 65535 uint16: empty either way
     else:
-        index_img = np.full(size, -1, dtype=np.int32)
+        index_img = np.full(size, empty, dtype=dt)
     plin = (proj.v.astype(np.intp) + (ry - v0)) * Wp + (proj.u.astype(np.intp) + rx)
-    index_img[plin] = np.arange(K, dtype=np.int32)
+    index_img[plin] = np.arange(K, dtype=dt)
     xt, g = _pair_thresholds(proj, params.max_3d_dist_m, params.max_3d_dist_rel)
     inv_dist = (1.0 / np.sqrt((offsets**2).sum(axis=1))).astype(np.float32)
     lin_off = offsets[:, 0] * Wp + offsets[:, 1]
     try:
-        return _adi_kernel(index_img, plin, lin_off, xt, g, inv_dist)
+        return _adi_kernel(index_img, empty, plin, lin_off, xt, g, inv_dist)
     finally:
-        index_img[plin] = -1  # leave the workspace empty for the next call
+        index_img[plin] = empty  # leave the workspace empty for the next call
 
 
 @numba.njit(cache=True, nogil=True)
 def _adi_kernel(
-    index_img: np.ndarray, plin: np.ndarray, lin_off: np.ndarray, xt: np.ndarray, g: np.ndarray, inv_dist: np.ndarray
+    index_img: np.ndarray,
+    empty: int,
+    plin: np.ndarray,
+    lin_off: np.ndarray,
+    xt: np.ndarray,
+    g: np.ndarray,
+    inv_dist: np.ndarray,
 ) -> np.ndarray:  # pragma: no cover
     """V per point: the loop of :func:`adi_values` (float32 test and values, float64 sums per side)."""
     K = plin.shape[0]
@@ -302,7 +310,7 @@ def _adi_kernel(
         w = inv_dist[o]
         for p in range(K):
             q = index_img[plin[p] + shift]
-            if q < 0:
+            if q == empty:
                 continue
             thr = g[p] + g[q]
             thr = thr * thr
