@@ -5,6 +5,7 @@ Unsynced drives may hold scans as text instead (one point per line, 'x y z refle
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -18,16 +19,21 @@ def read_velodyne_bin(path: str | Path) -> np.ndarray:
     """Read a KITTI .bin scan -> (M, 4) float32; a byte size that is not a multiple of 16 raises."""
     path = Path(path)
     try:
-        raw = path.read_bytes()
+        with open(path, "rb") as fh:
+            size = os.fstat(fh.fileno()).st_size
+            if size % POINT_BYTES:
+                raise KittiFormatError(
+                    path,
+                    f"size {size} bytes is not a multiple of {POINT_BYTES} "
+                    "(4 float32 per point): truncated or not a KITTI scan",
+                )
+            # read straight into a writable array (no bytes object and copy: ~2 MB a KITTI scan)
+            raw = np.fromfile(fh, dtype="<f4")
     except FileNotFoundError:
         raise KittiMissingError(path, "velodyne scan not found") from None
-    if len(raw) % POINT_BYTES:
-        raise KittiFormatError(
-            path,
-            f"size {len(raw)} bytes is not a multiple of {POINT_BYTES} "
-            "(4 float32 per point): truncated or not a KITTI scan",
-        )
-    points = np.frombuffer(raw, dtype="<f4").reshape(-1, 4).astype(np.float32)
+    if raw.shape[0] * 4 != size:
+        raise KittiFormatError(path, f"read {raw.shape[0] * 4} of {size} bytes: the file changed while read")
+    points = raw.reshape(-1, 4).astype(np.float32, copy=False)
     if not np.isfinite(points).all():
         bad = int((~np.isfinite(points).all(axis=1)).sum())
         raise KittiFormatError(path, f"{bad} point(s) with non-finite coordinates")
