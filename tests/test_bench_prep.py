@@ -41,3 +41,15 @@ def test_throughput_beside_head_checks_out_and_compares_caches():
     assert set(res["revisions"]) == {"this code", "baseline HEAD"}
     assert res["caches_byte_identical"] is True  # the working tree writes the caches HEAD writes
     assert res["speedup_loop"] > 0
+
+
+def test_streamed_bench_resizes_the_network_until_the_stages_are_within_3x():
+    from roadseg_cli.benchmarks.streaming import MAX_STAGE_RATIO, NETWORK_SIZES, _balanced_size
+
+    assert _balanced_size((96, 320), 0.067, 0.147) == (96, 320)  # 2.2x apart: kept
+    # preprocessing 39 ms, model 219 ms at 96x320 (this machine, 2026-12-19): a model of ~5,500 pixels balances
+    small = _balanced_size((96, 320), 0.039, 0.219)
+    assert small in NETWORK_SIZES and small[0] * small[1] < 96 * 320 / MAX_STAGE_RATIO
+    # the other way round (a model much faster than the preprocessing): a larger network
+    big = _balanced_size((64, 128), 0.050, 0.010)
+    assert big[0] * big[1] > 64 * 128

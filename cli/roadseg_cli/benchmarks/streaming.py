@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import subprocess
@@ -63,12 +64,29 @@ def untrained_checkpoint(path: Path, backbone: str, h: int, w: int) -> Path:
     return save_atomic(model_checkpoint(build_model(cfg), conf), path)
 
 
+#: network sizes (multiples of 32) the streamed benchmark may choose, largest first
+NETWORK_SIZES = ((128, 384), (96, 320), (96, 256), (64, 256), (64, 192), (64, 128), (32, 128))
+MAX_STAGE_RATIO = 3.0
+
+
+def _balanced_size(size: tuple[int, int], t_prep: float, t_model: float) -> tuple[int, int]:
+    """``size`` when the stages are within MAX_STAGE_RATIO, else the listed size whose pixel count is nearest
+    (in log scale) to the one that makes t_model equal to t_prep."""
+    ratio = max(t_prep, t_model) / max(min(t_prep, t_model), 1e-9)
+    if ratio <= MAX_STAGE_RATIO:
+        return size
+    want = size[0] * size[1] * t_prep / max(t_model, 1e-9)
+    return min(NETWORK_SIZES, key=lambda hw: abs(math.log(hw[0] * hw[1] / want)))
+
+
 def bench_streamed(quick: bool) -> dict[str, Any]:
     """Per-frame time of the sequential and the streamed (1 worker) paths on a synthetic KITTI-size drive.
 
     hidden_fraction = (t_seq - t_stream) / min(t_prep, t_model): the share of the shorter stage the overlap
-    hides. The model (paper-fusion-sd-n, HRNet-W18-Small-v2, 64x256 quick / 96x320 full) is sized so that
-    both stages take a similar time on the 2-core CPU (within 3x of each other).
+    hides. The model (paper-fusion-sd-n, HRNet-W18-Small-v2) is sized so that both stages take a similar time
+    (within ``MAX_STAGE_RATIO`` of each other): it starts at 64x256 (quick) / 96x320 (full) and, where the
+    sequential run measures the stages further apart, steps through ``NETWORK_SIZES`` to the size whose pixel
+    count the measured ratio asks for (the model's time grows with its pixels, the preprocessing's does not).
     """
 
     frames = 8 if quick else 30
@@ -91,9 +109,14 @@ def bench_streamed(quick: bool) -> dict[str, Any]:
             check=True,
         )
         drive = synth.stdout.strip().splitlines()[-1]
-        ck = untrained_checkpoint(t / "m.pt", "hrnet_w18_small_v2", h, w)
         t0 = time.perf_counter()
-        t_seq, t_prep, t_model = _predict(ck, drive, t / "seq", 0)
+        for attempt in range(3):
+            ck = untrained_checkpoint(t / f"m{attempt}.pt", "hrnet_w18_small_v2", h, w)
+            t_seq, t_prep, t_model = _predict(ck, drive, t / f"seq{attempt}", 0)
+            size = _balanced_size((h, w), t_prep, t_model)
+            if size == (h, w):
+                break
+            h, w = size
         t_stream, _, _ = _predict(ck, drive, t / "stream", 1)
         wall = time.perf_counter() - t0
     shorter = min(t_prep, t_model)
