@@ -100,7 +100,7 @@ def window_pairs(
     # gather through shifted views of the index image (no per-offset index arithmetic)
     lin_off = offsets[:, 0] * Wp + offsets[:, 1]
     base = int(-min(0, lin_off.min()))
-    xt, g = _pair_thresholds(proj, max_3d_dist_m, max_3d_dist_rel)
+    xt, g = pair_thresholds(proj, max_3d_dist_m, max_3d_dist_rel)
     # offsets in groups of about 2^18 candidate lookups: the temporaries of a group stay in cache, and there are
     # few enough groups that the per-call overhead stays small
     group = max(1, (1 << 18) // K)
@@ -146,7 +146,7 @@ def _index_image(
     return index_img, plin, empty_val, Wp
 
 
-def _pair_thresholds(proj: Projection, max_3d_dist_m: float, max_3d_dist_rel: float) -> tuple[np.ndarray, np.ndarray]:
+def pair_thresholds(proj: Projection, max_3d_dist_m: float, max_3d_dist_rel: float) -> tuple[np.ndarray, np.ndarray]:
     """(3, K) coordinate rows and g = a/2 + (b/2)·r per point, so that a pair's 3-D threshold a + b (r_p + r_q)/2
     is g_p + g_q."""
     xt = np.ascontiguousarray(proj.xyz.T)
@@ -237,10 +237,7 @@ def window_pairs_by_point(
     p = np.repeat(np.arange(K, dtype=np.int32), per_point)
     # the 3-D test of window_pairs, operation for operation (float32): |X_q - X_p|^2 <= (g_p + g_q)^2;
     # the p side is a repeat of the point's values (p-major order), the q side a near-sequential gather
-    xt = np.ascontiguousarray(proj.xyz.T)
-    g = np.sqrt(xt[0] * xt[0] + xt[1] * xt[1] + xt[2] * xt[2])
-    g *= np.float32(0.5 * max_3d_dist_rel)
-    g += np.float32(0.5 * max_3d_dist_m)
+    xt, g = pair_thresholds(proj, max_3d_dist_m, max_3d_dist_rel)
     thr = np.repeat(g, per_point)
     thr += g.take(q)
     thr *= thr
@@ -270,18 +267,9 @@ def adi_values(proj: Projection, params: AdiParams | None = None, workspace: np.
     offsets = half_window_offsets(params.window_h, params.window_w)
     if K == 0 or offsets.shape[0] == 0:
         return np.zeros(K, dtype=np.float32)
-    Wp = proj.width + 2 * rx
-    v0 = int(proj.v.min())
-    size = (int(proj.v.max()) - v0 + 1 + 2 * ry) * Wp
     # uint16 indices (empty 65535) when they fit: the 37 passes over the image move half the memory
-    dt, empty = (np.uint16, 65535) if K < 65535 else (np.int32, -1)
-    if workspace is not None and workspace.dtype == np.int32 and workspace.ndim == 1 and workspace.shape[0] >= size:
-        index_img = workspace.view(dt)[:size]  # all -1 int32 = all 65535 uint16: empty either way
-    else:
-        index_img = np.full(size, empty, dtype=dt)
-    plin = (proj.v.astype(np.intp) + (ry - v0)) * Wp + (proj.u.astype(np.intp) + rx)
-    index_img[plin] = np.arange(K, dtype=dt)
-    xt, g = _pair_thresholds(proj, params.max_3d_dist_m, params.max_3d_dist_rel)
+    index_img, plin, empty, Wp = _index_image(proj, ry, rx, workspace)
+    xt, g = pair_thresholds(proj, params.max_3d_dist_m, params.max_3d_dist_rel)
     inv_dist = (1.0 / np.sqrt((offsets**2).sum(axis=1))).astype(np.float32)
     lin_off = offsets[:, 0] * Wp + offsets[:, 1]
     try:

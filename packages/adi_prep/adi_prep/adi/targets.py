@@ -30,6 +30,7 @@ from adi_prep.adi._eig3 import (
     scatter_pixels,
 )
 from adi_prep.adi._kernels import window_moment_sums
+from adi_prep.adi.formula import pair_thresholds
 from adi_prep.geometry.projection import Projection
 from adi_prep.geometry.transforms import as_homogeneous
 
@@ -97,11 +98,7 @@ def neighbour_moment_sums(proj: Projection, params: NormalParams | None = None) 
     (p, q)-sorted pairs), so the same bits as that formulation (the tests keep it as the oracle).
     """
     params = params or NormalParams()
-    # half thresholds 0.5 (max_3d_dist_m + max_3d_dist_rel |X|), operation for operation as window_pairs_by_point
-    xt = np.ascontiguousarray(proj.xyz.T)
-    g = np.sqrt(xt[0] * xt[0] + xt[1] * xt[1] + xt[2] * xt[2])
-    g *= np.float32(0.5 * params.max_3d_dist_rel)
-    g += np.float32(0.5 * params.max_3d_dist_m)
+    _, g = pair_thresholds(proj, params.max_3d_dist_m, params.max_3d_dist_rel)  # the ADI's 3-D test's halves
     u, v = proj.u.astype(np.int64), proj.v.astype(np.int64)
     ry, rx = params.window_h // 2, params.window_w // 2
     return window_moment_sums(u, v, np.ascontiguousarray(proj.xyz), g, proj.width, ry, rx)
