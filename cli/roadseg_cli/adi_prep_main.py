@@ -3,6 +3,7 @@
 import click
 
 from roadseg_cli.adi_prep_cmds import (
+    align_check_cmd,
     cityscapes_cmd,
     export_png_cmd,
     inspect_cmd,
@@ -25,6 +26,7 @@ main.add_command(synth_cmd.synth)
 main.add_command(inspect_cmd.inspect)
 main.add_command(poses_cmd.poses)
 main.add_command(poses_fleet_cmd.poses_fleet)
+main.add_command(align_check_cmd.align_check)
 main.add_command(kitti_cmd.kitti)
 main.add_command(road_cmd.road)
 main.add_command(cityscapes_cmd.cityscapes)

@@ -85,6 +85,13 @@ class NavConfig:
     adaptive_passes: int = 2
     adaptive_max_scale: float = 30.0  # largest factor (the floor is 0.01)
     adaptive_window_s: float = 30.0
+    # zero-velocity update (Groves §15.3.3) while the vehicle stands: the records whose OXTS horizontal speed
+    # stays below zupt_speed_mps over +-zupt_window_s. The 106 real drives have 7.9k standstill records below
+    # 0.07 m/s (the OXTS velocity's own bias there: 0.01-0.05 m/s) and 36 between 0.07 and 0.1 m/s.
+    zupt: bool = True
+    zupt_speed_mps: float = 0.07
+    zupt_window_s: float = 0.5
+    zupt_sigma_mps: float = 0.002
     good_navstat: tuple[int, ...] = (4,)
     imu_average: Literal["auto", "end", "trapezoid", "spline"] = "auto"
     hole_factor: float = 3.0
@@ -150,6 +157,7 @@ class Measurements:
     # velocity integral (N, 3) m, attitude change minus the integrated gyro (N, 3) rad (oxts_checks)
     pos_residual: np.ndarray
     att_residual: np.ndarray
+    stationary: np.ndarray  # (N,) bool: the vehicle stands (NavConfig.zupt_*)
 
 
 @dataclass
@@ -258,6 +266,7 @@ def measurements_from_records(t: np.ndarray, rec: np.ndarray, w_b: np.ndarray, c
         pos_res[order[1:]] = np.nan_to_num(position_velocity_residual(tt, rec[order]), nan=1e6)
         att_res[order[1:]] = np.nan_to_num(attitude_gyro_residual(tt, C[order], w_b[order]), nan=1e6)
     per_axis = cfg.accuracy_per_axis
+    stationary = standstill_records(np.asarray(t, dtype=float), rec, cfg) if cfg.zupt else np.zeros(n, dtype=bool)
     return Measurements(
         pos,
         vel,
@@ -267,7 +276,19 @@ def measurements_from_records(t: np.ndarray, rec: np.ndarray, w_b: np.ndarray, c
         C,
         pos_res,
         att_res,
+        stationary,
     )
+
+
+def standstill_records(t: np.ndarray, rec: np.ndarray, cfg: NavConfig) -> np.ndarray:
+    """(N,) bool: every record within +-zupt_window_s of this one has an OXTS horizontal speed below
+    zupt_speed_mps (the vehicle stands: a zero-velocity update applies)."""
+    speed = np.hypot(np.asarray(rec["vn"], dtype=float), np.asarray(rec["ve"], dtype=float))
+    slow = np.isfinite(speed) & (speed < cfg.zupt_speed_mps)
+    lo = np.searchsorted(t, t - cfg.zupt_window_s, side="left")
+    hi = np.searchsorted(t, t + cfg.zupt_window_s, side="right")
+    bad = np.concatenate([[0], np.cumsum(~slow)])
+    return (bad[hi] - bad[lo]) == 0
 
 
 @dataclass
@@ -285,6 +306,7 @@ class FilterInputs:
     dw: np.ndarray  # (M-1, 3) change of the sampled angular rate across each step
     df: np.ndarray  # (M-1, 3) change of the sampled specific force
     interp_step: np.ndarray  # (M-1,) bool: the step uses IMU values interpolated across a hole
+    standing: np.ndarray  # (M-1,) bool: the vehicle stands over the step (both ends' records stationary)
     config: NavConfig  # the configuration in force for this input rate (NavConfig.for_input)
     scale_pos: np.ndarray  # (N, 3) per record: factor on the OXTS position error model (adaptive passes)
     scale_att: np.ndarray  # (N, 3) per record: factor on the white OXTS attitude noise

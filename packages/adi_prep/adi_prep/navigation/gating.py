@@ -87,6 +87,10 @@ def measurement_groups(
         R_att = R_att * inp.scale_att[r]
         z_att = 0.5 * np.array([D[2, 1] - D[1, 2], D[0, 2] - D[2, 0], D[1, 0] - D[0, 1]])
         groups.append(MeasurementGroup("attitude", z_att, H_att, R_att))
+    if meas.stationary[r]:  # z = 0 - v_ins (Groves §15.3.3)
+        H_zv = np.zeros((3, lay.n))
+        H_zv[:, VEL] = -np.eye(3)
+        groups.append(MeasurementGroup("zero-velocity", -vel, H_zv, np.full(3, cfg.zupt_sigma_mps**2)))
     if cfg.use_velocity and np.all(np.isfinite(meas.vel[r])):
         H_vel = np.zeros((3, lay.n))
         H_vel[:, VEL] = -np.eye(3)
@@ -136,6 +140,17 @@ def _reconverge(st: PassState, g: MeasurementGroup, y: np.ndarray) -> float:
         st.P = _inflate_nav(st.P, s)
         s_tot *= s
     return s_tot
+
+
+def _deweight(g: MeasurementGroup, x: np.ndarray, P: np.ndarray, gate: float) -> float:
+    """Factor on the group's white noise R that brings its NIS down to the gate."""
+    s = 1.0
+    for _ in range(60):
+        _, _, d2 = _nis(MeasurementGroup(g.kind, g.z, g.H, g.R_diag * s), x, P)
+        if d2 <= gate:
+            break
+        s *= 2.0
+    return s
 
 
 def _take_step(inp: FilterInputs, st: PassState, g: MeasurementGroup, y: np.ndarray) -> None:
@@ -195,6 +210,13 @@ def gate_groups(
             action = "rejected"
             if first is None:
                 st.first_reject_t[g.kind] = t_k
+        elif not passes and (g.kind == "zero-velocity" or (g.kind == "position" and inp.meas.stationary[r])):
+            # the vehicle stands: a position record failing the gate is the OXTS solution wandering
+            # (zero-velocity updates hold the INS), a failing zero-velocity update is the INS still carrying the
+            # velocity of the stop; either is used with its white noise widened until it passes, so that the
+            # INS follows gradually instead of jumping (no covariance inflation, Groves §15.3.3)
+            g.R_diag = g.R_diag * _deweight(g, st.x, st.P, gates[len(y)])
+            action = "deweighted"
         elif not passes and g.kind in ("position", "attitude"):
             out_reconv.append(Reconvergence(t_k, r, g.kind, float(np.linalg.norm(y)), _reconverge(st, g, y)))
             action = "reconverged"

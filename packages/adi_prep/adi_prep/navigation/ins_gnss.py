@@ -152,6 +152,8 @@ def prepare_inputs(
             is_meas[k] = True
             last_t = ep.t[k]
     interp_step = (ep.record[1:] < 0) | (ep.record[:-1] < 0)
+    still = np.concatenate([meas.stationary, [False]])[ep.record]  # record -1 (interpolated): not standing
+    standing = still[1:] & still[:-1]
     scale_pos, scale_att = scales if scales is not None else (np.ones((len(rec), 3)), np.ones((len(rec), 3)))
     return FilterInputs(
         ep,
@@ -165,6 +167,7 @@ def prepare_inputs(
         np.diff(ep.w_b, axis=0),
         np.diff(ep.f_b, axis=0),
         interp_step,
+        standing,
         cfg,
         scale_pos,
         scale_att,
@@ -219,7 +222,7 @@ def segment_noise(
         return q_psd, None
     tau = np.diff(inp.epochs.t[a : b + 1])
     speed = np.hypot(v_seg[:-1, 0], v_seg[:-1, 1])
-    q_g, q_a = sampling_variances(cfg.sampling, tau, inp.dw[a:b], inp.df[a:b], speed)
+    q_g, q_a = sampling_variances(cfg.sampling, tau, inp.dw[a:b], inp.df[a:b], speed, inp.standing[a:b])
     q_g[~sampled] = 0.0
     q_a[~sampled] = 0.0
     extra = np.zeros((b - a, lay.n, lay.n))

@@ -38,15 +38,28 @@ class SamplingNoise:
     accel_floor_psd: tuple[float, float, float] = (6.41e-6, 2.79e-6, 2.51e-6)  # m^2/s^3
     accel_change_gain: tuple[float, float, float] = (0.427, 0.0851, 0.307)
     accel_speed_psd: tuple[float, float, float] = (1.17e-5, 2.57e-5, 6.1e-5)  # m^2/s^3 per (m/s)^2
+    # steps while the vehicle stands (NavConfig.zupt_*): no road vibration to alias, the point sample's error is
+    # the sample's own scatter around a constant, var(x_k+1 - x_k) / 2 tau over the 5,754 real standstill steps
+    # (accelerometer). The gyro keeps its floor: its standstill scatter (2.9e-8, 6.6e-8, 3.5e-8 rad^2/s) let the
+    # zero-velocity updates tilt the smoother up to 0.56 deg away from the OXTS attitude on real standstill drives
+    # (2011_09_28_0220), 0.38 deg with the floor (docs/navigation_noise.md)
+    gyro_standstill_psd: tuple[float, float, float] = (1.13e-8, 1.12e-8, 1.82e-6)  # rad^2/s
+    accel_standstill_psd: tuple[float, float, float] = (5.97e-5, 9.89e-6, 8.82e-6)  # m^2/s^3
 
 
 def sampling_variances(
-    model: SamplingNoise, tau: np.ndarray, dw: np.ndarray, df: np.ndarray, speed: np.ndarray
+    model: SamplingNoise,
+    tau: np.ndarray,
+    dw: np.ndarray,
+    df: np.ndarray,
+    speed: np.ndarray,
+    standing: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-step gyro (rad^2) and accelerometer ((m/s)^2) sampling-error variances (N, 3), body axes FRD.
 
     tau (N,) step lengths, dw / df (N, 3) change of the sampled angular rate / specific force across each step,
-    speed (N,) horizontal speed (m/s) at the step start.
+    speed (N,) horizontal speed (m/s) at the step start, standing (N,) the vehicle stands over the step (the
+    standstill PSDs apply).
     """
     tau = np.asarray(tau, dtype=float)[:, None]
     v2 = np.asarray(speed, dtype=float)[:, None] ** 2
@@ -56,6 +69,9 @@ def sampling_variances(
     q_a = (np.asarray(model.accel_floor_psd) + np.asarray(model.accel_speed_psd) * v2) * tau + np.asarray(
         model.accel_change_gain
     ) * (np.asarray(df) * tau) ** 2
+    if standing is not None and np.any(standing):
+        q_g[standing] = (np.asarray(model.gyro_standstill_psd) * tau)[standing]
+        q_a[standing] = (np.asarray(model.accel_standstill_psd) * tau)[standing]
     return q_g, q_a
 
 

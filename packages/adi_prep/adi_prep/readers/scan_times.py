@@ -22,7 +22,7 @@ TIMESTAMP_FALLBACKS = ("none", "oxts")
 
 @dataclass
 class ScanTimes:
-    """(N,) int64 ns per scan, where they came from ('velodyne' or 'oxts'), and what was found on the way."""
+    """(N,) int64 ns per scan, where they came from ('velodyne', 'oxts-grid' or 'oxts'), and the problems found."""
 
     ns: np.ndarray
     source: str
@@ -51,7 +51,40 @@ def _oxts_stamps(drive, n_scans: int, why: str) -> ScanTimes:
         raise KittiFormatError(
             path, f"line {bad + 1}: the stamp repeats or goes back; cannot stand in as scan times ({why})"
         )
-    return ScanTimes(ox, "oxts", [f"{drive.path}: scan times are the synced OXTS stamps ({why})"])
+    grid = regular_scan_grid(ox)
+    if grid is None:
+        return ScanTimes(ox, "oxts", [f"{drive.path}: scan times are the synced OXTS stamps ({why})"])
+    return ScanTimes(
+        grid,
+        "oxts-grid",
+        [f"{drive.path}: scan times are the regular grid fitted to the synced OXTS stamps ({why})"],
+    )
+
+
+#: largest departure (ns) of a synced OXTS stamp from its fitted grid for the grid to stand in as scan times:
+#: the stamps are the 100 Hz samples nearest the scans (within 5 ms), plus a little clock jitter
+GRID_TOLERANCE_NS = 7_000_000
+
+
+def regular_scan_grid(oxts_ns: np.ndarray) -> np.ndarray | None:
+    """Scan times as the least-squares regular grid t_k = a + b k through the synced OXTS stamps, or None.
+
+    The scanner turns at a steady rate (real 2011_09_26_0001: Velodyne stamps 103.08 ms apart, SD 0.05 ms) and
+    each synced OXTS record is the ~100 Hz sample nearest its scan, so the OXTS stamps step by 100 or 110 ms and
+    scatter +-5 ms around the scan times; the fitted grid is within 0.6 ms RMS of the real Velodyne stamps
+    (up to a constant, the OXTS latency, which moves every scan alike). None when a stamp departs from the grid
+    by more than GRID_TOLERANCE_NS (a dropped scan or an irregular clock: the stamps are then used as they are).
+    """
+    ns = np.asarray(oxts_ns, dtype=np.int64)
+    if ns.size < 3:
+        return None
+    k = np.arange(ns.size, dtype=np.float64)
+    rel = (ns - ns[0]).astype(np.float64)
+    slope, icpt = np.polyfit(k, rel, 1)
+    fit = icpt + slope * k
+    if np.max(np.abs(rel - fit)) > GRID_TOLERANCE_NS:
+        return None
+    return ns[0] + np.round(fit).astype(np.int64)
 
 
 def camera_time_problems(drive, fallback: str = "none") -> list[str]:

@@ -1,0 +1,185 @@
+"""`adi-prep align-check`: how well pose sources register a drive's real scans, without ground truth."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+from roadseg_cli.options import check_output, output_locks
+
+
+def _parse_poses(values: tuple[str, ...]) -> list[tuple[str, Path]]:
+    """NAME=FILE or FILE (named by its stem) pairs, names unique."""
+    out: list[tuple[str, Path]] = []
+    for v in values:
+        name, sep, path = v.partition("=")
+        p = Path(path if sep else v)
+        name = name if sep else p.stem
+        if not p.is_file():
+            raise click.BadParameter(f"{p}: no such file", param_hint="--poses")
+        if name in [n for n, _ in out] or name in ("oxts", "filter", "smoother"):
+            raise click.BadParameter(f"{name!r}: the name is taken (give NAME=FILE)", param_hint="--poses")
+        out.append((name, p))
+    return out
+
+
+def _frames(spec: str | None, n: int) -> list[int]:
+    """Frames A:B (B exclusive, either side optional) within 0..n-1."""
+    if not spec:
+        return list(range(n))
+    a, sep, b = spec.partition(":")
+    try:
+        lo, hi = int(a) if a else 0, int(b) if b else n
+    except ValueError:
+        raise click.BadParameter(f"{spec!r}: expected A:B", param_hint="--frames") from None
+    if not sep or not 0 <= lo < hi:
+        raise click.BadParameter(f"{spec!r}: expected A:B with 0 <= A < B", param_hint="--frames")
+    return list(range(lo, min(hi, n)))
+
+
+@click.command("align-check")
+@click.option(
+    "--drive",
+    "drive_dir",
+    required=True,
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Raw drive folder with velodyne_points/ and oxts/ (the scans are the check).",
+)
+@click.option(
+    "--poses",
+    "pose_files",
+    multiple=True,
+    help="NAME=FILE or FILE: a pose file (one line per scan, 12 numbers, T_world<-imu), e.g. from `adi-prep "
+    "poses`. Repeatable.",
+)
+@click.option(
+    "--source",
+    "sources",
+    multiple=True,
+    type=click.Choice(["filter", "smoother"]),
+    help="Also estimate this source here (default options). Repeatable; with no --poses and no --source: smoother.",
+)
+@click.option(
+    "--out",
+    "out_dir",
+    required=True,
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Report folder: alignment.md, alignment.json, alignment.png.",
+)
+@click.option("--frames", "frames_spec", default=None, help="Scans A:B only (B exclusive).")
+@click.option(
+    "--lags", default="1,2", show_default=True, help="Scan lags K: scan t-K is moved into scan t (comma-separated)."
+)
+@click.option(
+    "--deskew/--no-deskew",
+    default=False,
+    show_default=True,
+    help="Motion-compensate every scan with each source's own trajectory before the check (docs/alignment.md).",
+)
+def align_check(
+    drive_dir: Path,
+    pose_files: tuple[str, ...],
+    sources: tuple[str, ...],
+    out_dir: Path,
+    frames_spec: str | None,
+    lags: str,
+    deskew: bool,
+) -> None:
+    """Compare pose sources by how well they register the drive's scans t-1, t-2 into scan t (no ground truth).
+
+    The raw OXTS solution is always the reference (ratio 1); below 1 registers the scans better.
+    """
+    from adi_prep.navigation.ins_gnss import NavigationError
+    from adi_prep.readers.errors import KittiFormatError
+
+    try:
+        lag_list = tuple(sorted({int(x) for x in lags.split(",") if x.strip()}))
+    except ValueError:
+        raise click.BadParameter(f"{lags!r}: expected integers such as 1,2", param_hint="--lags") from None
+    if not lag_list or min(lag_list) < 1:
+        raise click.BadParameter(f"{lags!r}: lags must be >= 1", param_hint="--lags")
+    files = _parse_poses(pose_files)
+    if not drive_dir.is_dir():
+        raise click.ClickException(f"{drive_dir}: no such folder")
+    check_output(out_dir, "dir", "--out")
+    with output_locks(out_dir / "alignment"):
+        try:
+            rep, title, problems = _run(
+                drive_dir, files, sources or (() if files else ("smoother",)), frames_spec, lag_list, deskew
+            )
+        except (KittiFormatError, NavigationError, FileNotFoundError) as exc:
+            raise click.ClickException(str(exc)) from None
+        from adi_prep.geometry.alignment_report import markdown, write_report
+
+        paths = write_report(rep, out_dir, title)
+    for p in problems + rep.problems:
+        click.echo(f"warning: {p}", err=True)
+    click.echo(markdown(rep, title))
+    click.echo(f"report written to {paths['md']}")
+
+
+def _run(drive_dir: Path, files, sources, frames_spec, lags, deskew):
+    """Read the drive, the pose sources and the scans; the alignment report, its title and the problems."""
+    from functools import lru_cache
+
+    import numpy as np
+    from adi_prep.geometry.alignment import AlignmentConfig, check_poses
+    from adi_prep.geometry.deskew import deskew_scan, scan_twists
+    from adi_prep.navigation.ins_gnss import run_filter
+    from adi_prep.navigation.poses import drive_inputs, estimate_scan_poses, poses_from_run
+    from adi_prep.readers.poses import read_poses_txt
+    from adi_prep.readers.raw import RawDrive
+
+    drive = RawDrive(drive_dir)
+    if not drive.has_data("velodyne"):
+        raise click.ClickException(f"{drive_dir}: no velodyne_points/data: the check needs the scans")
+    inp = drive_inputs(drive)
+    n = len(inp.t_scans)
+    poses = {
+        "oxts": estimate_scan_poses(
+            inp.t_oxts, inp.records, inp.t_scans, "oxts", scan_records=inp.scan_records
+        ).T_world_imu
+    }
+    if sources:
+        run = run_filter(inp.t_oxts, inp.records, None, inp.source_name)
+        for s in sources:
+            poses[s] = poses_from_run(run, inp.t_scans, s, t0_ns=inp.t0_ns).T_world_imu
+    for name, path in files:
+        T = read_poses_txt(path)
+        if len(T) != n:
+            raise click.ClickException(f"{path}: {len(T)} poses for {n} scans")
+        poses[name] = T
+    frames = _frames(frames_spec, n)
+    counts = [drive.velodyne_path(i).stat().st_size // 16 for i in range(n)]
+    rec = inp.scan_records
+    speed = np.hypot(np.asarray(rec["vn"], dtype=float), np.asarray(rec["ve"], dtype=float))
+    raw = lru_cache(maxsize=8)(drive.velodyne)
+    Tvi = drive.calib.T_velo_imu
+    cfg = AlignmentConfig(lags=lags)
+    period = float(np.median(np.diff(inp.t_scans))) if n > 1 else 0.1  # one rotation per scan
+    total = len(frames) * len(lags) * (len(poses) if deskew else 1)
+    with click.progressbar(length=total, label="aligning scan pairs", file=sys.stderr) as bar:
+        if not deskew:
+            rep = check_poses(raw, frames, counts, poses, Tvi, speed, "oxts", cfg, lambda: bar.update(1))
+        else:
+            rep = None
+            for name, T in poses.items():
+                tw = scan_twists(T, inp.t_scans, Tvi)
+                scan = lru_cache(maxsize=8)(lambda i, tw=tw: deskew_scan(raw(i), tw[i], period))
+                one = check_poses(scan, frames, counts, {name: T}, Tvi, speed, name, cfg, lambda: bar.update(1))
+                rep = one if rep is None else _merge(rep, one)
+            from adi_prep.geometry.alignment import summarise
+
+            rep = summarise(rep.lags, "oxts", cfg) if rep is not None else rep
+    title = f"{drive_dir.name}{' (deskewed)' if deskew else ''}"
+    return rep, title, list(inp.problems)
+
+
+def _merge(a, b):
+    """Residuals of b's sources added to a's (the same pairs)."""
+    for k, lr in b.lags.items():
+        a.lags[k].residuals.update(lr.residuals)
+    a.problems = list(dict.fromkeys(a.problems + b.problems))
+    return a
