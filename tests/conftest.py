@@ -42,6 +42,20 @@ def road_sample_root(kitti_samples: Path) -> Path:
     return kitti_samples / "data_road"
 
 
+@pytest.fixture(scope="session")
+def real_drive_0052(shared_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The real raw drive 2011_09_26_drive_0052_sync (78 scans, OXTS), unpacked once per session."""
+    import tarfile
+
+    archive = shared_dir / "kitti_raw_0052.tar.xz"
+    if not archive.is_file():
+        pytest.fail(f"{archive} not found (set ROADSEG_SHARED)")
+    out = tmp_path_factory.mktemp("kitti_raw_0052")
+    with tarfile.open(archive) as tar:
+        tar.extractall(out, filter="data")
+    return out / "kitti_raw_0052" / "2011_09_26" / "2011_09_26_drive_0052_sync"
+
+
 @pytest.fixture(scope="module")
 def one_torch_thread():
     """One intra-op thread for a module's tests: on a shared 2-core machine OpenMP's spinning threads made small

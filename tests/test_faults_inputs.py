@@ -220,8 +220,10 @@ def test_timestamp_fallback_takes_the_oxts_stamps_and_records_it(drive, tmp_path
     with h5py.File(out, "r") as f:
         import json
 
-        assert json.loads(f.attrs["params"])["scan_time_source"] == "oxts"
-        assert np.array_equal(f["timestamps_ns"][()], read_timestamps(d / "oxts" / "timestamps.txt"))
+        assert json.loads(f.attrs["params"])["scan_time_source"] == "oxts-grid"
+        ox = read_timestamps(d / "oxts" / "timestamps.txt")  # the regular grid through them, within 10 ms
+        ts = f["timestamps_ns"][()]
+        assert np.abs(ts - ox).max() <= 10_000_000 and np.all(np.diff(np.diff(ts)) <= 1)
         problems = str(f.attrs["problems"])
     assert "velodyne_points/timestamps.txt" in problems and "image_02/timestamps.txt" in problems
 

@@ -215,6 +215,15 @@ def _oxts_stamps(drive: Path) -> np.ndarray:
     return read_timestamps(drive / "oxts" / "timestamps.txt")
 
 
+def _oxts_grid(drive: Path) -> np.ndarray:
+    """The least-squares regular grid through the synced OXTS stamps (readers.scan_times), by lstsq."""
+    ns = _oxts_stamps(drive)
+    k = np.arange(len(ns), dtype=float)
+    A = np.stack([np.ones_like(k), k], 1)
+    coef = np.linalg.lstsq(A, (ns - ns[0]).astype(float), rcond=None)[0]
+    return ns[0] + np.round(A @ coef).astype(np.int64)
+
+
 def test_drive_without_velodyne_stamps_gets_the_oxts_stamps_recorded(drive, tmp_path):
     d = _copy_drive(drive, tmp_path / "raw")
     (d / "velodyne_points" / "timestamps.txt").unlink()
@@ -223,9 +232,9 @@ def test_drive_without_velodyne_stamps_gets_the_oxts_stamps_recorded(drive, tmp_
     assert res.exit_code == 0, res.output
     with h5py.File(out, "r") as f:
         ts = f["timestamps_ns"][()]
-        assert np.array_equal(ts, _oxts_stamps(d)) and np.all(ts > 0)
+        assert np.abs(ts - _oxts_grid(d)).max() <= 1 and np.all(ts > 0)
         assert not np.array_equal(ts, _oxts_stamps(drive))  # not the scans' own stamps
-        assert '"scan_time_source": "oxts"' in f.attrs["params"]
+        assert '"scan_time_source": "oxts-grid"' in f.attrs["params"]
         assert "synced OXTS stamps" in f.attrs["problems"] and "timestamps.txt does not exist" in f.attrs["problems"]
 
 
@@ -252,8 +261,8 @@ def test_bad_velodyne_stamps_stop_with_file_and_line_unless_oxts_fallback(drive,
     res = run("kitti", "--drive", d, "--out", out, "--pose-source", "oxts", "--timestamp-fallback", "oxts")
     assert res.exit_code == 0, res.output
     with h5py.File(out, "r") as f:
-        assert np.array_equal(f["timestamps_ns"][()], _oxts_stamps(d))
+        assert np.abs(f["timestamps_ns"][()] - _oxts_grid(d)).max() <= 1
         assert not np.array_equal(f["timestamps_ns"][()], _oxts_stamps(drive))
-        assert '"scan_time_source": "oxts"' in f.attrs["params"]
+        assert '"scan_time_source": "oxts-grid"' in f.attrs["params"]
         assert '"timestamp_fallback": "oxts"' in f.attrs["params"]
         assert "synced OXTS stamps" in f.attrs["problems"]

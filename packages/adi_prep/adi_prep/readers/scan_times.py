@@ -62,8 +62,9 @@ def _oxts_stamps(drive, n_scans: int, why: str) -> ScanTimes:
 
 
 #: largest departure (ns) of a synced OXTS stamp from its fitted grid for the grid to stand in as scan times:
-#: the stamps are the 100 Hz samples nearest the scans (within 5 ms), plus a little clock jitter
-GRID_TOLERANCE_NS = 7_000_000
+#: the stamps are the ~100 Hz samples nearest the scans (within 5 ms of a regular 100 Hz stream; real
+#: 2011_09_26_0001 reaches 6.9 ms), far below a dropped scan's 100 ms
+GRID_TOLERANCE_NS = 10_000_000
 
 
 def regular_scan_grid(oxts_ns: np.ndarray) -> np.ndarray | None:

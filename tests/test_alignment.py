@@ -1,0 +1,166 @@
+"""The label-free alignment check (geometry.alignment, adi-prep align-check), deskewing, and their real-data figures."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from scipy.spatial.transform import Rotation
+
+from adi_prep.geometry.alignment import (
+    AlignmentConfig,
+    full_scans,
+    pair_residual,
+    prepare_target,
+    ratio_summary,
+    relative_transforms,
+    speed_class,
+)
+from adi_prep.geometry.deskew import ScanTwist, deskew_points, point_time_offsets, scan_twists
+from adi_prep.navigation.filter_records import NavConfig, standstill_records
+from adi_prep.readers.scan_times import regular_scan_grid
+from adi_prep.readers.timestamps import read_timestamps
+from roadseg_cli.adi_prep_main import main as adi_prep
+
+
+def _walls(rng: np.random.Generator, n: int = 4000) -> np.ndarray:
+    """Points on two walls x = +-10 m (normal along x) and on the ground z = -1.7 m, within 4-40 m."""
+    y = rng.uniform(-8, 8, n)
+    z = rng.uniform(-1.5, 2.0, n)
+    x = np.where(rng.random(n) < 0.5, 10.0, -10.0)
+    ground = np.stack([rng.uniform(-20, 20, n), rng.uniform(-20, 20, n), np.full(n, -1.7)], 1)
+    return np.concatenate([np.stack([x, y, z], 1), ground])
+
+
+def test_pair_residual_is_the_point_to_plane_distance_on_walls_only():
+    rng = np.random.default_rng(0)
+    cfg = AlignmentConfig()
+    target = prepare_target(_walls(rng), cfg)
+    source = _walls(np.random.default_rng(1))
+    assert pair_residual(target, source, np.eye(4), cfg) < 1e-6  # the same planes: zero distance
+    T = np.eye(4)
+    T[0, 3] = 0.05  # 5 cm along the walls' normal: every wall point is 50 mm off its plane
+    assert pair_residual(target, source, T, cfg) == pytest.approx(50.0, abs=0.5)
+    T = np.eye(4)
+    T[2, 3] = 0.05  # 5 cm up: the walls do not see it, the ground (left out) would
+    assert pair_residual(target, source, T, cfg) < 1e-6
+
+
+def test_a_ground_only_pair_or_a_nan_pose_has_no_residual():
+    rng = np.random.default_rng(0)
+    cfg = AlignmentConfig()
+    ground = _walls(rng)[4000:]
+    assert np.isnan(pair_residual(prepare_target(ground, cfg), ground, np.eye(4), cfg))
+    walls = _walls(rng)
+    assert np.isnan(pair_residual(prepare_target(walls, cfg), walls, np.full((4, 4), np.nan), cfg))
+
+
+def test_relative_transforms_follow_reference_formula():
+    rng = np.random.default_rng(3)
+    T = np.tile(np.eye(4), (5, 1, 1))
+    T[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.1, (5, 3))).as_matrix()
+    T[:, :3, 3] = rng.normal(0, 5, (5, 3))
+    Tvi = np.eye(4)
+    Tvi[:3, 3] = (-0.81, 0.32, -0.80)
+    rel = relative_transforms(T, Tvi, 2)
+    assert np.all(np.isnan(rel[:2]))
+    for t in range(2, 5):  # reference.md §1.5, written out with plain inverses
+        expect = Tvi @ np.linalg.inv(T[t]) @ T[t - 2] @ np.linalg.inv(Tvi)
+        assert np.allclose(rel[t], expect, atol=1e-12)
+
+
+def test_ratio_summary_and_its_bootstrap_interval():
+    cfg = AlignmentConfig(bootstrap=500)
+    ref = np.array([10.0, 20.0, 30.0, np.nan, 40.0])
+    s = ratio_summary(0.5 * ref, ref, cfg)
+    assert (s.pairs, s.ratio, s.low, s.high) == (4, pytest.approx(0.5), pytest.approx(0.5), pytest.approx(0.5))
+    noisy = ref * np.array([0.4, 0.6, 0.5, 1.0, 0.5])
+    s = ratio_summary(noisy, ref, cfg)
+    assert s.ratio == pytest.approx((4 + 12 + 15 + 20) / 100.0)
+    assert s.low < s.ratio < s.high
+
+
+def test_speed_classes_and_partial_scans():
+    cfg = AlignmentConfig()
+    speed = np.array([2.0, 2.0, 0.3, 0.05, 0.02, 0.02])
+    assert [speed_class(speed, t, 1, cfg) for t in range(1, 6)] == ["moving", "moving", "slow", "standstill", "standstill"]
+    assert speed_class(speed, 4, 2, cfg) == "slow"  # the largest speed over t-2..t
+    kept, partial = full_scans([100, 110, 105, 60, 108], range(5))
+    assert kept == [0, 1, 2, 4] and partial == [3]
+
+
+def test_deskew_undoes_a_rolling_shutter_scan_against_ground_truth():
+    """A static scene scanned while the scanner moves and turns: each point measured from the pose at its own time
+    (scipy's rotation as the independent forward model); deskewing brings it back to the reference frame."""
+    rng = np.random.default_rng(5)
+    truth = rng.uniform(-30, 30, (3000, 3))
+    v, w = np.array([2.5, 0.3, 0.0]), np.array([0.01, -0.02, 0.4])
+    dt = point_time_offsets(truth)  # the azimuth barely changes over the scan: time from the true direction
+    measured = np.empty_like(truth)
+    for i, (p, d) in enumerate(zip(truth, dt, strict=True)):
+        R = Rotation.from_rotvec(w * d).as_matrix()  # scanner at t_ref + d, seen from t_ref
+        measured[i] = R.T @ (p - v * d)
+    back = deskew_points(measured, dt, ScanTwist(v, w))
+    assert np.max(np.abs(back - truth)) < 1e-9
+    assert np.max(np.abs(measured - truth)) > 0.1  # the skew is there to undo
+    assert point_time_offsets(np.array([[1.0, 0.0, 0.0], [-1.0, 1e-9, 0.0], [0.0, 1.0, 0.0]])) == pytest.approx(
+        [0.0, -0.05, -0.025]
+    )  # forward at the reference time, clockwise: left a quarter turn before, the back half a turn
+
+
+def test_scan_twists_recover_a_constant_motion():
+    t = np.arange(5) * 0.1
+    T = np.tile(np.eye(4), (5, 1, 1))
+    T[:, :3, :3] = Rotation.from_rotvec(np.outer(t, [0, 0, 0.3])).as_matrix()
+    T[:, 0, 3] = 2.0 * t  # world x, the body turning: velocity in the body frame rotates
+    tw = scan_twists(T, t, np.eye(4))
+    assert np.allclose(tw[2].w, [0, 0, 0.3], atol=1e-9)
+    R2 = T[2, :3, :3]
+    assert np.allclose(tw[2].v, R2.T @ [2.0, 0, 0], atol=0.01)
+
+
+def test_regular_grid_matches_the_real_velodyne_stamps(raw_sample_drive):
+    """Real 2011_09_26_0001: the grid fitted to the synced OXTS stamps is within 1 ms of the real Velodyne stamps
+    (up to a constant), the OXTS stamps themselves scatter +-5 ms around them."""
+    velo = read_timestamps(raw_sample_drive / "velodyne_points" / "timestamps.txt")
+    oxts = read_timestamps(raw_sample_drive / "oxts" / "timestamps.txt")
+    grid = regular_scan_grid(oxts)
+    assert grid is not None and grid.dtype == np.int64
+
+    def rms_ms(ns: np.ndarray) -> float:
+        d = (ns - velo).astype(float)
+        return float(np.sqrt(np.mean((d - d.mean()) ** 2)) / 1e6)
+
+    assert rms_ms(grid) < 1.0
+    assert rms_ms(oxts) > 2.0
+    gap = oxts.copy()
+    gap[10:] += 50_000_000  # a dropped scan: no regular grid
+    assert regular_scan_grid(gap) is None
+
+
+def test_standstill_records_on_the_real_drive(real_drive_0052):
+    from adi_prep.readers.oxts import load_oxts
+
+    s = load_oxts(real_drive_0052 / "oxts")
+    still = standstill_records(s.t_seconds(), s.records, NavConfig())
+    assert still[60:77].all()  # the car stands from frame ~55
+    assert not still[:50].any()  # 2.5 m/s down to 0.4 m/s
+
+
+def test_align_check_on_the_real_drive_registers_better_than_oxts(real_drive_0052, tmp_path):
+    """The issue's figures on real 2011_09_26_0052, through the command (thresholds: docs/alignment.md)."""
+    res = CliRunner().invoke(adi_prep, ["align-check", "--drive", str(real_drive_0052), "--out", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    assert "Traceback" not in res.output
+    rep = json.loads((tmp_path / "alignment.json").read_text())
+    for name in ("alignment.md", "alignment.png"):
+        assert (tmp_path / name).stat().st_size > 100
+    s = rep["summary"]["smoother"]
+    assert rep["summary"]["oxts"]["2"]["all"]["ratio"] == pytest.approx(1.0)
+    for k, cls, limit in ((2, "all", 0.90), (2, "moving", 0.93), (2, "standstill", 0.85), (1, "all", 0.95)):
+        r = s[str(k)][cls]
+        assert r["ratio"] <= limit, (k, cls, r)
+        assert r["high"] < 1.0, (k, cls, r)
+    assert s["2"]["all"]["pairs"] == 75  # frame 77 (partial) left out
