@@ -6,9 +6,6 @@ import json
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
-from scipy.spatial.transform import Rotation
-
 from adi_prep.geometry.alignment import (
     AlignmentConfig,
     full_scans,
@@ -22,7 +19,9 @@ from adi_prep.geometry.deskew import ScanTwist, deskew_points, point_time_offset
 from adi_prep.navigation.filter_records import NavConfig, standstill_records
 from adi_prep.readers.scan_times import regular_scan_grid
 from adi_prep.readers.timestamps import read_timestamps
+from click.testing import CliRunner
 from roadseg_cli.adi_prep_main import main as adi_prep
+from scipy.spatial.transform import Rotation
 
 
 def _walls(rng: np.random.Generator, n: int = 4000) -> np.ndarray:
@@ -85,7 +84,13 @@ def test_ratio_summary_and_its_bootstrap_interval():
 def test_speed_classes_and_partial_scans():
     cfg = AlignmentConfig()
     speed = np.array([2.0, 2.0, 0.3, 0.05, 0.02, 0.02])
-    assert [speed_class(speed, t, 1, cfg) for t in range(1, 6)] == ["moving", "moving", "slow", "standstill", "standstill"]
+    assert [speed_class(speed, t, 1, cfg) for t in range(1, 6)] == [
+        "moving",
+        "moving",
+        "slow",
+        "standstill",
+        "standstill",
+    ]
     assert speed_class(speed, 4, 2, cfg) == "slow"  # the largest speed over t-2..t
     kept, partial = full_scans([100, 110, 105, 60, 108], range(5))
     assert kept == [0, 1, 2, 4] and partial == [3]
