@@ -11,7 +11,8 @@ and turns once per ``period_s``, so a point at azimuth phi was measured at
 (``direction`` -1: the azimuth decreases with time, the scanner turns clockwise seen from above, as Velodyne
 documents for the HDL-64E; on the real drive 2011_09_26_0052 compensating in that direction registers the
 moving scans better than in the other, docs/alignment.md). With the scanner's velocity v and angular rate w
-over the rotation (velodyne frame at t_ref, constant twist), the point measured at t_ref + dt in the frame of that instant is, in the frame of t_ref,
+over the rotation (velodyne frame at t_ref, constant twist), the point measured at t_ref + dt in the frame of
+that instant is, in the frame of t_ref,
 
     x_ref = R(w dt) x + v dt,
 
