@@ -85,7 +85,7 @@ class NavConfig:
     adaptive_passes: int = 2
     adaptive_max_scale: float = 30.0  # largest factor (the floor is 0.01)
     adaptive_window_s: float = 30.0
-    # zero-velocity update (Groves §15.3.3) while the vehicle stands: the records whose OXTS horizontal speed
+    # zero-velocity update (Groves §15.3.2) while the vehicle stands: the records whose OXTS horizontal speed
     # stays below zupt_speed_mps over +-zupt_window_s. The 106 real drives have 7.9k standstill records below
     # 0.07 m/s (the OXTS velocity's own bias there: 0.01-0.05 m/s) and 36 between 0.07 and 0.1 m/s.
     zupt: bool = True

@@ -87,7 +87,7 @@ def measurement_groups(
         R_att = R_att * inp.scale_att[r]
         z_att = 0.5 * np.array([D[2, 1] - D[1, 2], D[0, 2] - D[2, 0], D[1, 0] - D[0, 1]])
         groups.append(MeasurementGroup("attitude", z_att, H_att, R_att))
-    if meas.stationary[r]:  # z = 0 - v_ins (Groves §15.3.3)
+    if meas.stationary[r]:  # z = 0 - v_ins (Groves §15.3.2)
         H_zv = np.zeros((3, lay.n))
         H_zv[:, VEL] = -np.eye(3)
         groups.append(MeasurementGroup("zero-velocity", -vel, H_zv, np.full(3, cfg.zupt_sigma_mps**2)))
@@ -214,7 +214,7 @@ def gate_groups(
             # the vehicle stands: a position record failing the gate is the OXTS solution wandering
             # (zero-velocity updates hold the INS), a failing zero-velocity update is the INS still carrying the
             # velocity of the stop; either is used with its white noise widened until it passes, so that the
-            # INS follows gradually instead of jumping (no covariance inflation, Groves §15.3.3)
+            # INS follows gradually instead of jumping (no covariance inflation, Groves §15.3.2)
             g.R_diag = g.R_diag * _deweight(g, st.x, st.P, gates[len(y)])
             action = "deweighted"
         elif not passes and g.kind in ("position", "attitude"):
