@@ -1,7 +1,8 @@
 """The pipeline's import contract (docs/architecture.md): a stage imports only the stages before it.
 
 adi_prep: readers -> navigation -> geometry -> adi -> cache; synth (the synthetic world) may use them all, and
-nothing in adi_prep imports synth. roadseg_model never imports adi_prep. The CLI (roadseg_cli) may import
+nothing in adi_prep imports synth. roadseg_model never imports adi_prep. input_guard (the checks of untrusted
+inputs both libraries share) imports only the standard library, numpy and h5py. The CLI (roadseg_cli) may import
 anything. An AST walk over every module, so the test also fails on an import inside a function.
 """
 
@@ -39,8 +40,26 @@ def violations(root: Path = ROOT) -> list[str]:
     out = _stage_order(root)
     out += _top_level_imports(root / "packages" / "roadseg_model", root, "adi_prep", "roadseg_model imports adi_prep")
     out += _synthetic_world_users(root)
+    out += _input_guard_imports(root)
     # the libraries know no UI toolkit: the CLI is click
     out += _top_level_imports(root / "packages", root, "click", "a library module imports click")
+    return out
+
+
+#: what input_guard may import besides the standard library
+GUARD_DEPENDENCIES = ("numpy", "h5py", "input_guard")
+
+
+def _input_guard_imports(root: Path) -> list[str]:
+    """input_guard modules importing anything but the standard library, numpy and h5py."""
+    import sys
+
+    out = []
+    for path in sorted((root / "packages" / "input_guard").rglob("*.py")):
+        for line, mod in imported_modules(path):
+            top = mod.split(".")[0]
+            if top not in GUARD_DEPENDENCIES and top not in sys.stdlib_module_names:
+                out.append(f"{path.relative_to(root)}:{line}: input_guard imports {mod}")
     return out
 
 
@@ -119,3 +138,11 @@ def test_the_architecture_figure_draws_the_enforced_order():
 
     fig = runpy.run_path(str(ROOT / "docs" / "architecture_figure.py"), run_name="figure")
     assert fig["STAGES"] == ADI_ORDER
+
+
+def test_the_contract_test_catches_input_guard_importing_a_library(tmp_path):
+    guard = tmp_path / "packages" / "input_guard" / "input_guard"
+    guard.mkdir(parents=True)
+    (guard / "bad.py").write_text("import json\nimport numpy\n\n\ndef f():\n    import torch\n")
+    found = _input_guard_imports(tmp_path)
+    assert len(found) == 1 and "bad.py:6: input_guard imports torch" in found[0], found
