@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 import pytest
 from adi_prep._testing.fakedrive import FakeDriveConfig, write_fake_drive
-from fault_support import clean_error, copy_drive, run, tiny_train_args
+from fault_support import clean_error, copy_drive, run, snapshot, tiny_train_args, written_outside
 from roadseg_cli.adi_prep_main import main as adi_prep
 
 
@@ -395,3 +395,162 @@ def test_a_second_training_run_in_the_same_folder_is_refused(tmp_path):
         res = run(roadseg, *tiny_train_args(good, good, run_dir))
         clean_error(res, "another run is writing it", f"pid {os.getpid()}")
     assert not (run_dir / "last.pt").exists()
+
+
+# ---- untrusted caches: strings that become file names, external storage, declared sizes ------------------------
+# Each cache is refused at open with a message naming the file and the problem; nothing is written outside --out.
+
+
+def _toy_cache(path: Path, ids=None, categories=None) -> Path:
+    """A 2-frame toy cache (32 x 64) with the given frame ids / categories."""
+    from roadseg_model._testing.toy_cache import toy_frames, write_cache
+
+    frames = toy_frames(2, 32, 64, seed=0, categories=("um",))
+    for k, fr in enumerate(frames):
+        if ids is not None:
+            fr["frame_id"] = ids[k]
+        if categories is not None:
+            fr["category"] = categories[k]
+    return write_cache(path, frames)
+
+
+def _roadseg(*args):
+    from roadseg_cli.roadseg_main import main as roadseg
+
+    return run(roadseg, *args)
+
+
+def test_a_category_leaving_out_cannot_overwrite_the_benchmark_ground_truth(lidar_checkpoint, tmp_path):
+    gt = tmp_path / "data_road" / "training" / "gt_image_2" / "um_road_000000.png"
+    gt.parent.mkdir(parents=True)
+    gt.write_bytes(b"the ground truth")
+    evil = "../data_road/training/gt_image_2/um"
+    cache = _toy_cache(tmp_path / "evil.h5", ids=["000000", "000001"], categories=[evil, evil])
+    out = tmp_path / "pred"
+    before = snapshot(tmp_path)
+    res = _roadseg("predict", "--ckpt", lidar_checkpoint, "--data", cache, "--out", out)
+    clean_error(res, str(cache), "categories", "refused")
+    assert gt.read_bytes() == b"the ground truth"
+    assert written_outside(tmp_path, out, before) == []
+
+
+@pytest.mark.parametrize("frame_id", ["../../x", "/abs/x"])
+def test_frame_ids_leaving_out_are_refused_by_export_png(tmp_path, frame_id):
+    if frame_id.startswith("/abs"):
+        (tmp_path / "abs").mkdir()
+        frame_id = str(tmp_path / "abs" / "x")
+    cache = _toy_cache(tmp_path / "evil.h5", ids=[frame_id, "um_000001"])
+    out = tmp_path / "o1" / "o2" / "out"
+    before = snapshot(tmp_path)
+    res = run(adi_prep, "export-png", cache, "--out", out)
+    clean_error(res, str(cache), "frame_ids", "refused")
+    assert written_outside(tmp_path, out, before) == []
+
+
+def test_the_output_join_refuses_names_that_leave_the_folder(tmp_path):
+    from input_guard import UntrustedInputError, output_path
+
+    assert output_path(tmp_path, "overlay", "um_road_000000.png") == tmp_path / "overlay" / "um_road_000000.png"
+    (tmp_path / "link").symlink_to(tmp_path.parent)
+    for parts in (("..", "x.png"), ("/etc/passwd",), ("a/../../b",), ("",), (".hidden",), ("link", "x.png")):
+        with pytest.raises(UntrustedInputError):
+            output_path(tmp_path, *parts)
+
+
+def _external_rgb_cache(tmp_path: Path) -> tuple[Path, Path]:
+    """A toy cache whose 'rgb' dataset is declared as external storage in a local 'secret' file."""
+    cache = _toy_cache(tmp_path / "ext.h5")
+    secret = tmp_path / "secret.bin"
+    secret.write_bytes(bytes(range(256)) * (2 * 32 * 64 * 3 // 256))
+    with h5py.File(cache, "r+") as f:
+        del f["rgb"]
+        f.create_dataset("rgb", shape=(2, 32, 64, 3), dtype="u1", external=[(str(secret), 0, secret.stat().st_size)])
+    return cache, secret
+
+
+@pytest.mark.parametrize("command", ["export-png", "predict", "inspect --verify"])
+def test_external_storage_in_a_cache_is_refused(lidar_checkpoint, tmp_path, command):
+    cache, secret = _external_rgb_cache(tmp_path)
+    out = tmp_path / "out"
+    before = snapshot(tmp_path)
+    if command == "export-png":
+        res = run(adi_prep, "export-png", cache, "--out", out)
+    elif command == "predict":
+        res = _roadseg("predict", "--ckpt", lidar_checkpoint, "--data", cache, "--out", out)
+    else:
+        res = run(adi_prep, "inspect", cache, "--verify")
+    clean_error(res, str(cache), "'rgb'", "external storage")
+    assert written_outside(tmp_path, out, before) == []
+    assert not list(out.rglob("*.png")) if out.exists() else True
+
+
+def _declared_cache(path: Path, n: int, h: int, w: int, chunk_hw: tuple[int, int] | None = None) -> Path:
+    """A cache of the documented layout declaring ``n`` frames of ``h`` x ``w``, holding none (chunks unallocated)."""
+    ch, cw = chunk_hw or (h, w)
+    rows = min(n, 1024)
+    with h5py.File(path, "w") as f:
+        for name, dt, c in (("rgb", "u1", 3), ("adi", "f2", 3), ("adi_valid", "?", 3), ("label", "u1", 0)):
+            shape, chunks = ((n, h, w, c), (1, ch, cw, c)) if c else ((n, h, w), (1, ch, cw))
+            f.create_dataset(name, shape=shape, dtype=dt, chunks=chunks, fillvalue=1)
+        for name in ("frame_ids", "sources", "categories"):
+            f.create_dataset(name, shape=(n,), dtype=h5py.string_dtype(), chunks=(rows,))
+        f.create_dataset("timestamps_ns", shape=(n,), dtype="i8", chunks=(rows,))
+        f.create_dataset("poses", shape=(n, 4, 4), dtype="f8", chunks=(rows, 4, 4))
+        f.create_dataset("image_size", shape=(n, 2), dtype="i4", chunks=(rows, 2), fillvalue=max(h, w))
+        f.create_dataset("written", shape=(n,), dtype="?", chunks=(rows,), fillvalue=True)
+        g = f.create_group("calib")
+        for k, s in (("P2", (3, 4)), ("R0_rect", (4, 4)), ("Tr_velo_to_cam", (4, 4)), ("Tr_cam_to_road", (4, 4))):
+            g.create_dataset(k, shape=(n, *s), dtype="f8", chunks=(rows, *s))
+        f.attrs["params"] = "{}"
+        f.attrs["complete"] = True
+    return path
+
+
+@pytest.mark.parametrize("declared", ["10^12 frames", "frames of 100000 x 100000"])
+@pytest.mark.parametrize("command", ["inspect", "inspect --verify", "eval", "predict", "train"])
+def test_declared_sizes_over_the_limits_are_refused_before_allocating(lidar_checkpoint, tmp_path, declared, command):
+    if declared == "10^12 frames":
+        cache = _declared_cache(tmp_path / "big.h5", 10**12, 2, 2)
+        needle = "1000000000000 rows"
+    else:
+        cache = _declared_cache(tmp_path / "big.h5", 2, 100000, 100000, chunk_hw=(512, 512))
+        needle = "100000 x 100000"
+    out = tmp_path / "out"
+    before = snapshot(tmp_path)
+    res = {
+        "inspect": lambda: run(adi_prep, "inspect", cache),
+        "inspect --verify": lambda: run(adi_prep, "inspect", cache, "--verify"),
+        "eval": lambda: _roadseg("eval", "--ckpt", lidar_checkpoint, "--data", cache),
+        "predict": lambda: _roadseg("predict", "--ckpt", lidar_checkpoint, "--data", cache, "--out", out),
+        "train": lambda: _roadseg(*tiny_train_args(cache, cache, out, "paper-fusion-s")),
+    }[command]()
+    clean_error(res, str(cache), needle)
+    assert written_outside(tmp_path, out, before) == []
+
+
+def test_frame_arrays_not_chunked_one_frame_per_chunk_are_refused(tmp_path):
+    cache = _declared_cache(tmp_path / "c.h5", 4, 32, 64)
+    with h5py.File(cache, "r+") as f:
+        del f["rgb"]
+        f.create_dataset("rgb", shape=(4, 32, 64, 3), dtype="u1", chunks=(4, 32, 64, 3))
+    clean_error(run(adi_prep, "inspect", cache), str(cache), "one frame per chunk")
+
+
+@pytest.mark.parametrize("link", ["soft", "external"])
+def test_links_in_a_cache_are_refused(tmp_path, link):
+    cache = _toy_cache(tmp_path / "c.h5")
+    other = _toy_cache(tmp_path / "other.h5")
+    with h5py.File(cache, "r+") as f:
+        del f["categories"]
+        f["categories"] = h5py.SoftLink("/sources") if link == "soft" else h5py.ExternalLink(str(other), "/sources")
+    clean_error(run(adi_prep, "export-png", cache, "--out", tmp_path / "out"), str(cache), "'categories'", "link")
+
+
+def test_the_pipelines_caches_pass_the_validation(drive, tmp_path):
+    from input_guard import validate_cache
+
+    cache = tmp_path / "c.h5"
+    assert run(adi_prep, "kitti", "--drive", drive, "--out", cache, "--pose-source", "groundtruth").exit_code == 0
+    with h5py.File(cache, "r") as f:
+        layout = validate_cache(f)
+    assert layout.frames == 3 and layout.height > 0

@@ -40,6 +40,8 @@ def export_png(cache: Path, out: Path, frames: str | None, max_depth: float) -> 
         with click.progressbar(positions, label="frames", file=sys.stderr) as bar:
             for i in bar:
                 written += len(export_pngs(cache, i, out, max_depth=max_depth))
+    except CacheError as exc:
+        raise click.ClickException(str(exc)) from None
     finally:
         lock.release()
     click.echo(f"{out}: {written} images from {len(positions)} frames of {cache}")

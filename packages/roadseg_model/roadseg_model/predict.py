@@ -10,7 +10,8 @@ Output layout under the output folder:
 - ``overlay/<stem>.png``: the RGB image with the road probability tinted in green;
 - ``panels/<name>``: a picture composed by the caller (raw drives: image, ADI channels, prediction).
 
-Each file is written to a temporary name and renamed, so an interrupted run leaves only complete files.
+Each file is written to a temporary name and renamed, so an interrupted run leaves only complete files. Every
+output path is made by ``input_guard.output_path`` (names of the safe character set, never leaving the folder).
 ``predict_caches`` runs over adi-prep caches; ``predict_frames`` over frames prepared elsewhere (the CLI
 preprocesses a raw drive on the fly with adi_prep and streams its frames in), timing preprocessing and model.
 """
@@ -31,6 +32,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from input_guard import UntrustedInputError, output_path
 from torch import Tensor
 from torch.utils.data import DataLoader
 
@@ -84,6 +86,14 @@ def depth_png(depth: np.ndarray) -> np.ndarray:
     return np.clip(np.round(np.where(depth > 0, depth, 0) * 256.0), 0, 65535).astype(np.uint16)
 
 
+def _under(out: Path, *parts: str) -> Path:
+    """``input_guard.output_path`` with its refusal as a PredictError."""
+    try:
+        return output_path(out, *parts)
+    except UntrustedInputError as exc:
+        raise PredictError(str(exc)) from None
+
+
 class PredictionWriter:
     """Writes one frame's PNGs (road, overlay, BEV, depth, panel) under ``out``; ``count`` frames so far."""
 
@@ -101,9 +111,10 @@ class PredictionWriter:
 
         stem = name[:-4]
         if "road" in pred:
-            write_png(self.out / name, pred["road"])
+            write_png(_under(self.out, name), pred["road"])
             if rgb is not None:
-                write_png(self.out / "overlay" / name, cv2.cvtColor(overlay(rgb, pred["road_prob"]), cv2.COLOR_RGB2BGR))
+                picture = cv2.cvtColor(overlay(rgb, pred["road_prob"]), cv2.COLOR_RGB2BGR)
+                write_png(_under(self.out, "overlay", name), picture)
             if self.bev:
                 if calib is None:
                     raise PredictError(f"{name}: bird's-eye view needs the frame's calibration")
@@ -111,9 +122,9 @@ class PredictionWriter:
                 key = (hom.tobytes(), pred["road"].shape)
                 if key not in self.luts:
                     self.luts[key] = bev_lookup(hom, pred["road"].shape)
-                write_png(self.out / "bev" / name, self.luts[key].apply(pred["road"], 0))
+                write_png(_under(self.out, "bev", name), self.luts[key].apply(pred["road"], 0))
         if "depth" in pred:
-            write_png(self.out / "depth" / f"{stem}.png", depth_png(pred["depth"]))
+            write_png(_under(self.out, "depth", f"{stem}.png"), depth_png(pred["depth"]))
         self.count += 1
 
     def write_panel(self, name: str, picture: np.ndarray) -> None:
@@ -121,7 +132,7 @@ class PredictionWriter:
         import cv2
 
         (self.out / "panels").mkdir(exist_ok=True)
-        write_png(self.out / "panels" / name, cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
+        write_png(_under(self.out, "panels", name), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
 
 
 def check_bev_calib(calib: dict, where: str) -> None:

@@ -6,8 +6,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from input_guard import UntrustedInputError, output_path
 
 from adi_prep.cache.reader import read_frame
+from adi_prep.cache.writer import CacheError
 
 #: points of a real scan cover ~3 % of a KITTI image: each is drawn as a square of this side (pixels)
 POINT_SIZE = 3
@@ -123,7 +125,7 @@ def normals_colour(normals: np.ndarray, valid: np.ndarray) -> np.ndarray:
 
 
 def export_pngs(cache: str | Path, i: int, out_dir: str | Path, max_depth: float = 80.0) -> list[Path]:
-    """Write frame ``i``'s five PNGs into ``out_dir``; returns their paths."""
+    """Write frame ``i``'s five PNGs into ``out_dir``; returns their paths (CacheError for a name leaving it)."""
     fr = read_frame(cache, i)
     out_dir = Path(out_dir)
     name = fr["frame_id"] or f"{i:06d}"
@@ -136,7 +138,10 @@ def export_pngs(cache: str | Path, i: int, out_dir: str | Path, max_depth: float
     }
     paths = []
     for kind, rgb in images.items():
-        path = out_dir / f"{name}_{kind}.png"
+        try:
+            path = output_path(out_dir, f"{name}_{kind}.png")
+        except UntrustedInputError as exc:
+            raise CacheError(cache, f"frame {i}: {exc}") from None
         if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
             raise OSError(f"{path}: could not be written")
         paths.append(path)

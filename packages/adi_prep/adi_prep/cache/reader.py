@@ -1,4 +1,8 @@
-"""Reading helpers for the HDF5 caches written by :mod:`adi_prep.cache.writer`."""
+"""Reading helpers for the HDF5 caches written by :mod:`adi_prep.cache.writer`.
+
+Every cache is opened through ``_open``, which checks it with ``input_guard.validate_cache`` (declared shapes,
+dtypes, chunking, counts, storage, links, names) before anything is read: a cache is untrusted input.
+"""
 
 from __future__ import annotations
 
@@ -6,18 +10,29 @@ import json
 from pathlib import Path
 
 import h5py
+from input_guard import UntrustedInputError, validate_cache
 
 from adi_prep.cache.writer import FRAME_DATASETS, CacheError
 
 
 def _open(path: str | Path) -> h5py.File:
+    """The cache opened read-only and validated (CacheError naming the file and the problem)."""
     path = Path(path)
     if not path.is_file():
         raise CacheError(path, "cache file not found")
     try:
-        return h5py.File(path, "r")
+        f = h5py.File(path, "r")
     except OSError as exc:
         raise CacheError(path, f"not a readable HDF5 file ({exc})") from None
+    try:
+        validate_cache(f, path)
+    except UntrustedInputError as exc:
+        f.close()
+        raise CacheError(path, str(exc).removeprefix(f"{path}: ")) from None
+    except (OSError, KeyError) as exc:
+        f.close()
+        raise CacheError(path, f"damaged cache metadata ({exc})") from None
+    return f
 
 
 def _s(x) -> str:

@@ -15,7 +15,9 @@ With ``flip=True`` an item is mirrored left-right with probability 1/2, decided 
 resumed run sees the same augmentation; the normals' x component is negated with it.
 
 h5py handles are opened lazily in the process that reads (so each DataLoader worker opens its own after fork)
-and are never pickled.
+and are never pickled. A cache is untrusted input: every cache is checked by ``input_guard.validate_cache``
+(declared shapes, dtypes, chunking, counts, storage, links, names) when it is first opened, before anything is
+read from it.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import cv2
 import h5py
 import numpy as np
 import torch
+from input_guard import UntrustedInputError, validate_cache
 from torch.utils.data import Dataset
 
 from roadseg_model.fusion import InputMode
@@ -92,11 +95,21 @@ def _check_cache(path: Path, f: h5py.File, need: Sequence[str], allow_incomplete
 
 
 def _open_cache(path: str | Path) -> h5py.File:
-    """h5py.File(path, 'r'), a truncated or non-HDF5 file being a DataError that names it."""
+    """h5py.File(path, 'r') validated (input_guard), a truncated, non-HDF5 or refused file being a DataError that
+    names it."""
     try:
-        return h5py.File(path, "r")
+        f = h5py.File(path, "r")
     except OSError as exc:
         raise DataError(f"{path}: not a readable HDF5 cache (truncated or damaged?): {exc}") from None
+    try:
+        validate_cache(f, path)
+    except UntrustedInputError as exc:
+        f.close()
+        raise DataError(str(exc)) from None
+    except (OSError, KeyError) as exc:
+        f.close()
+        raise DataError(f"{path}: damaged cache metadata ({exc})") from None
+    return f
 
 
 def compute_adi_norm(paths: Sequence[str | Path], max_frames: int = 64) -> AdiNorm:
@@ -255,11 +268,7 @@ class CacheDataset(Dataset):
         """Append cache ``ci``'s usable frames (ids, categories, native sizes) and what it holds."""
         if not p.is_file():
             raise DataError(f"{p}: cache file not found")
-        try:
-            f = h5py.File(p, "r")
-        except OSError as e:
-            raise DataError(f"{p}: not a readable HDF5 file ({e})") from e
-        with f:
+        with _open_cache(p) as f:
             rows = _check_cache(p, f, need, allow_incomplete)
             ids = [_str(x) for x in f["frame_ids"][:]]
             cats = [_str(x) for x in f["categories"][:]] if "categories" in f else [""] * len(ids)
@@ -425,11 +434,11 @@ def read_rows(f: h5py.File, name: str, r: int, H: int, W: int, path: Path, frame
 
 def cache_has_labels(path: str | Path, sample: int = 3) -> bool:
     """Whether a cache holds road labels: some evaluated pixel (0 or 1) in one of its first ``sample`` frames."""
-    try:
-        with h5py.File(path, "r") as f:
-            if "label" not in f:
-                return False
-            lab = f["label"]
+    with _open_cache(path) as f:
+        if "label" not in f:
+            return False
+        lab = f["label"]
+        try:
             return any(bool((lab[i] != 255).any()) for i in range(min(sample, lab.shape[0])))
-    except OSError as exc:
-        raise DataError(f"{path}: not a readable HDF5 file ({exc})") from exc
+        except OSError as exc:
+            raise DataError(f"{path}: dataset 'label' cannot be read: damaged cache ({exc})") from None
