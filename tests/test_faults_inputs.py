@@ -13,7 +13,7 @@ import h5py
 import numpy as np
 import pytest
 from adi_prep._testing.fakedrive import FakeDriveConfig, write_fake_drive
-from fault_support import clean_error, copy_drive, no_traceback, run
+from fault_support import clean_error, copy_drive, no_traceback, png_bytes, run, snapshot, written_outside
 from roadseg_cli.adi_prep_main import main as adi_prep
 
 
@@ -297,3 +297,71 @@ def test_corrupted_real_oxts_records_do_not_move_the_poses(raw_sample_drive, cle
     # scan registration needs the relative motion: consecutive poses move as in the clean run within 5 cm
     dstep = np.linalg.norm(np.diff(T[:, :3, 3], axis=0) - np.diff(C[:, :3, 3], axis=0), axis=1)
     assert dp.max() < max_m and drot.max() < max_deg and dstep.max() < 0.05, (dp.max(), drot.max(), dstep.max())
+
+
+# ---- images are untrusted: a PNG header declaring a huge image is refused before OpenCV allocates -------------
+# (input_guard.limits: MAX_IMAGE_SIDE 8192 pixels a side, MAX_IMAGE_PIXELS 2^24; OpenCV's own limit is 2^30)
+
+
+@pytest.fixture(scope="module")
+def big_valid_png(tmp_path_factory) -> Path:
+    """A valid 30000 x 30000 grey PNG of ~0.9 MB (OpenCV would decode it: 0.9 GB grey, 2.7 GB RGB)."""
+    path = tmp_path_factory.mktemp("png") / "big.png"
+    path.write_bytes(png_bytes(30000, 30000, colour_type=0, rows=30000))
+    return path
+
+
+def _bomb(kind: str, big_valid_png: Path) -> bytes:
+    """A tiny PNG whose header alone declares 40000 x 40000 RGB (over 2^30 pixels), or the valid big one."""
+    return png_bytes(40000, 40000) if kind == "header of 40000 x 40000" else big_valid_png.read_bytes()
+
+
+PNG_BOMBS = ["header of 40000 x 40000", "valid 30000 x 30000"]
+
+
+@pytest.mark.parametrize("kind", PNG_BOMBS)
+def test_a_png_declaring_a_huge_image_is_refused_by_the_readers(tmp_path, big_valid_png, kind):
+    from adi_prep.readers import KittiFormatError
+    from adi_prep.readers.images import png_size, read_image
+
+    path = tmp_path / "x.png"
+    path.write_bytes(_bomb(kind, big_valid_png))
+    for fn in (png_size, read_image):
+        with pytest.raises(KittiFormatError, match="over the limit of 8192 pixels a side"):
+            fn(path)
+
+
+@pytest.mark.parametrize("kind", PNG_BOMBS)
+def test_a_png_declaring_a_huge_image_stops_kitti_naming_the_file(drive, tmp_path, big_valid_png, kind):
+    d = copy_drive(drive, tmp_path)
+    image = d / "image_02" / "data" / "0000000001.png"
+    image.write_bytes(_bomb(kind, big_valid_png))
+    out = tmp_path / "out" / "c.h5"
+    out.parent.mkdir()
+    before = snapshot(tmp_path)
+    res = run(adi_prep, "kitti", "--drive", d, "--out", out, "--pose-source", "groundtruth")
+    clean_error(res, str(image), "PNG header", "over the limit")
+    assert written_outside(tmp_path, out.parent, before) == []
+    assert not out.exists()
+
+
+@pytest.fixture(scope="module")
+def road_world(tmp_path_factory) -> Path:
+    from adi_prep.synth.road_set import RoadSetConfig, synth_road_set
+
+    root = tmp_path_factory.mktemp("road_world")
+    synth_road_set(root, RoadSetConfig(train_frames=1, test_frames=1, stride=2, seed=3, size="small"))
+    return root
+
+
+@pytest.mark.parametrize("kind", PNG_BOMBS)
+def test_a_png_declaring_a_huge_image_stops_match_road_naming_the_file(road_world, tmp_path, big_valid_png, kind):
+    road = Path(shutil.copytree(road_world / "data_road", tmp_path / "data_road"))
+    image = sorted((road / "training" / "image_2").glob("*.png"))[0]
+    image.write_bytes(_bomb(kind, big_valid_png))
+    out = tmp_path / "out" / "mapping.txt"
+    out.parent.mkdir()
+    before = snapshot(tmp_path)
+    res = run(adi_prep, "match-road", "--road-root", road, "--raw-root", road_world, "--out", out, "--workers", "1")
+    clean_error(res, str(image), "PNG header", "over the limit")
+    assert written_outside(tmp_path, out.parent, before) == []

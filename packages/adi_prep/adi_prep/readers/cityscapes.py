@@ -39,7 +39,7 @@ import cv2
 import numpy as np
 
 from adi_prep.readers.errors import KittiFormatError, KittiMissingError
-from adi_prep.readers.images import read_image
+from adi_prep.readers.images import decode_image, read_image
 
 CITYSCAPES_SPLITS = ("train", "val", "test")
 ROAD_LABEL_ID = 7  # gtFine labelIds: 7 = road
@@ -174,7 +174,7 @@ def _read_single_channel(path: str | Path, dtype: type, what: str, missing: str)
     path = Path(path)
     if not path.is_file():
         raise CityscapesMissingError(path, missing)
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    img = decode_image(path, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise CityscapesFormatError(path, "cannot be decoded as an image")
     if img.dtype != dtype or img.ndim != 2:

@@ -15,6 +15,7 @@ import numpy as np
 
 from adi_prep.readers.calib import calib_matrix, read_calib_file
 from adi_prep.readers.errors import KittiFormatError, KittiMissingError
+from adi_prep.readers.images import decode_image
 from adi_prep.readers.poses import read_poses_txt
 from adi_prep.readers.timestamps import read_timestamps
 
@@ -45,7 +46,7 @@ class GroundTruth:
         path = self.road_mask_path(i)
         if not path.is_file():
             raise KittiMissingError(path, "road mask not found")
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        img = decode_image(path, cv2.IMREAD_UNCHANGED)
         if img is None:
             raise KittiFormatError(path, "cannot be decoded as an image")
         if img.ndim != 2 or img.dtype != np.uint8:

@@ -1,4 +1,9 @@
-"""Camera images through OpenCV: colour PNGs are returned RGB (OpenCV reads BGR), grey ones as (H, W)."""
+"""Camera images through OpenCV: colour PNGs are returned RGB (OpenCV reads BGR), grey ones as (H, W).
+
+Images are untrusted input: every decode goes through ``decode_image``, which reads a PNG's declared size from
+its header first and refuses more than input_guard's limits (MAX_IMAGE_SIDE pixels a side, MAX_IMAGE_PIXELS in
+all; OpenCV alone would decode up to 2^30 pixels: gigabytes from a file of a megabyte) before OpenCV allocates.
+"""
 
 from __future__ import annotations
 
@@ -6,10 +11,34 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from input_guard import UntrustedInputError, check_image_size
 
 from adi_prep.readers.errors import KittiFormatError, KittiMissingError
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def png_header_size(path: str | Path) -> tuple[int, int] | None:
+    """(H, W) declared by a PNG's IHDR, checked against the image limits (KittiFormatError); None for other files."""
+    with open(path, "rb") as fh:
+        head = fh.read(24)
+    if len(head) < 24 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+        return None
+    h, w = int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
+    try:
+        check_image_size(path, h, w, "PNG header")
+    except UntrustedInputError as exc:
+        raise KittiFormatError(path, str(exc).removeprefix(f"{path}: ")) from None
+    return h, w
+
+
+def decode_image(path: str | Path, flags: int) -> np.ndarray | None:
+    """``cv2.imread(path, flags)`` after the header's size check; an OpenCV error is a KittiFormatError."""
+    png_header_size(path)
+    try:
+        return cv2.imread(str(path), flags)
+    except cv2.error as exc:
+        raise KittiFormatError(path, f"cannot be decoded as an image ({str(exc).strip().splitlines()[-1]})") from None
 
 
 def read_image(path: str | Path) -> np.ndarray:
@@ -20,11 +49,11 @@ def read_image(path: str | Path) -> np.ndarray:
     if _is_8bit_rgb_png(path):
         # the camera images (KITTI's and the synthetic world's): decoded straight to RGB (libpng swaps the
         # channels while decoding; a separate BGR -> RGB pass cost ~0.5 ms a KITTI frame), the same pixels
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR_RGB)
+        img = decode_image(path, cv2.IMREAD_COLOR_RGB)
         if img is None:
             raise KittiFormatError(path, "cannot be decoded as an image")
         return img
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    img = decode_image(path, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise KittiFormatError(path, "cannot be decoded as an image")
     if img.dtype != np.uint8:
@@ -54,10 +83,9 @@ def write_image(path: str | Path, image: np.ndarray) -> None:
 
 
 def png_size(path: str | Path) -> tuple[int, int]:
-    """(H, W) from a PNG header (no decoding); falls back to decoding for other files."""
-    with open(path, "rb") as fh:
-        head = fh.read(24)
-    if len(head) == 24 and head[:8] == _PNG_SIGNATURE:
-        return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
+    """(H, W) from a PNG header (no decoding; over the image limits: KittiFormatError); decodes other files."""
+    size = png_header_size(path)
+    if size is not None:
+        return size
     img = read_image(path)
     return img.shape[0], img.shape[1]

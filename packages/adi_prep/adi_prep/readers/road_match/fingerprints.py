@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from adi_prep.readers.errors import KittiFormatError, KittiMissingError
+from adi_prep.readers.images import decode_image
 from adi_prep.readers.road_match.config import (
     SCAN_CLOSE,
     SCAN_DIFFERS,
@@ -30,10 +31,10 @@ def thumbnail(grey: np.ndarray, shape: tuple[int, int] = THUMB_SHAPE) -> np.ndar
 def fingerprint_image(path: str | Path) -> tuple[int, int, np.ndarray]:
     """Image file -> (height, width, thumbnail); an unreadable file raises KittiFormatError."""
     path = Path(path)
-    grey = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if not path.is_file():
+        raise KittiMissingError(path, "image not found")
+    grey = decode_image(path, cv2.IMREAD_GRAYSCALE)
     if grey is None:
-        if not path.is_file():
-            raise KittiMissingError(path, "image not found")
         raise KittiFormatError(path, "cannot be decoded as an image")
     return int(grey.shape[0]), int(grey.shape[1]), thumbnail(grey)
 
