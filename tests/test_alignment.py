@@ -164,7 +164,9 @@ def test_align_check_on_the_real_drive_registers_better_than_oxts(real_drive_005
         assert (tmp_path / name).stat().st_size > 100
     s = rep["summary"]["smoother"]
     assert rep["summary"]["oxts"]["2"]["all"]["ratio"] == pytest.approx(1.0)
-    for k, cls, limit in ((2, "all", 0.90), (2, "moving", 0.93), (2, "standstill", 0.85), (1, "all", 0.95)):
+    # the issue's criteria for moving (K=2 <= 0.92) and standstill (<= 0.65) pairs; overall, the first navigation
+    # round's figures (K=2 0.84, K=1 0.92; the issue asks for 0.80 and 0.88, not reached yet: docs/alignment.md)
+    for k, cls, limit in ((2, "all", 0.84), (2, "moving", 0.92), (2, "standstill", 0.65), (1, "all", 0.92)):
         r = s[str(k)][cls]
         assert r["ratio"] <= limit, (k, cls, r)
         assert r["high"] < 1.0, (k, cls, r)

@@ -92,6 +92,13 @@ class NavConfig:
     zupt_speed_mps: float = 0.07
     zupt_window_s: float = 0.5
     zupt_sigma_mps: float = 0.002
+    # zero-angular-rate update at the same records (Groves §15.3.3): white noise of one gyro sample at standstill,
+    # sqrt(var(w_k+1 - w_k) / 2) over the 5,754 real standstill steps (0.031 / 0.047 / 0.034 deg/s, FRD)
+    zaru: bool = True
+    # the groups that, failing the gate while the vehicle stands, are the OXTS solution moving (its position
+    # wander, its attitude jitter) rather than the INS drifting: used with a widened R, no re-convergence
+    standstill_deweight: tuple[str, ...] = ("position", "attitude")
+    zaru_sigma_rad_s: tuple[float, float, float] = (5.4e-4, 8.1e-4, 5.9e-4)
     good_navstat: tuple[int, ...] = (4,)
     imu_average: Literal["auto", "end", "trapezoid", "spline"] = "auto"
     hole_factor: float = 3.0

@@ -11,7 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from adi_prep.navigation.filter import ATT, POS, VEL
+from adi_prep.navigation.earth import earth_rate_ned
+from adi_prep.navigation.filter import ATT, BG, POS, VEL
 from adi_prep.navigation.filter_records import (
     FilterInputs,
     FilterRun,
@@ -61,9 +62,19 @@ class MeasurementGroup:
 
 
 def measurement_groups(
-    inp: FilterInputs, cfg: NavConfig, r: int, pos: np.ndarray, vel: np.ndarray, att: np.ndarray, dt_aid: float
+    inp: FilterInputs,
+    cfg: NavConfig,
+    r: int,
+    pos: np.ndarray,
+    vel: np.ndarray,
+    att: np.ndarray,
+    dt_aid: float,
+    w_b: np.ndarray | None = None,
+    b_gyro: np.ndarray | None = None,
 ) -> list[MeasurementGroup]:
-    """Position (+ attitude with aiding, + velocity if asked) measurement groups of record r at the nominal."""
+    """Position (+ attitude with aiding, + velocity if asked, + zero velocity / angular rate while the vehicle
+    stands) measurement groups of record r at the nominal; w_b is the record's gyro sample (FRD) and b_gyro the
+    gyro bias the nominal removes (both needed for the zero-angular-rate update)."""
     lay, meas = inp.layout, inp.meas
     H_pos = np.zeros((3, lay.n))
     H_pos[:, POS] = -np.eye(3)
@@ -91,6 +102,13 @@ def measurement_groups(
         H_zv = np.zeros((3, lay.n))
         H_zv[:, VEL] = -np.eye(3)
         groups.append(MeasurementGroup("zero-velocity", -vel, H_zv, np.full(3, cfg.zupt_sigma_mps**2)))
+        if cfg.zaru and w_b is not None and b_gyro is not None:
+            # zero angular rate (Groves §15.3.3): the body turns with the Earth only, so the sample minus the
+            # removed bias and the Earth rate is the remaining bias error, z = w_b - b_g - C_n^b w_ie^n = db_g
+            H_zr = np.zeros((3, lay.n))
+            H_zr[:, BG] = np.eye(3)
+            z_zr = w_b - b_gyro - att.T @ earth_rate_ned(float(pos[0]))
+            groups.append(MeasurementGroup("zero-rate", z_zr, H_zr, np.asarray(cfg.zaru_sigma_rad_s) ** 2))
     if cfg.use_velocity and np.all(np.isfinite(meas.vel[r])):
         H_vel = np.zeros((3, lay.n))
         H_vel[:, VEL] = -np.eye(3)
@@ -210,11 +228,14 @@ def gate_groups(
             action = "rejected"
             if first is None:
                 st.first_reject_t[g.kind] = t_k
-        elif not passes and (g.kind == "zero-velocity" or (g.kind == "position" and inp.meas.stationary[r])):
-            # the vehicle stands: a position record failing the gate is the OXTS solution wandering
-            # (zero-velocity updates hold the INS), a failing zero-velocity update is the INS still carrying the
-            # velocity of the stop; either is used with its white noise widened until it passes, so that the
-            # INS follows gradually instead of jumping (no covariance inflation, Groves §15.3.2)
+        elif not passes and (
+            g.kind in ("zero-velocity", "zero-rate") or (g.kind in cfg.standstill_deweight and inp.meas.stationary[r])
+        ):
+            # the vehicle stands: a position or attitude record failing the gate is the OXTS solution moving
+            # (zero-velocity and zero-rate updates hold the INS), a failing zero-velocity / zero-rate update is
+            # the INS still carrying the motion or bias error of the stop; each is used with its white noise
+            # widened until it passes, so that the INS follows gradually instead of jumping (no covariance
+            # inflation; Groves §15.3.2-15.3.3)
             g.R_diag = g.R_diag * _deweight(g, st.x, st.P, gates[len(y)])
             action = "deweighted"
         elif not passes and g.kind in ("position", "attitude"):

@@ -425,7 +425,9 @@ def _forward_pass(
         if not inp.is_meas[b]:
             continue
         r = int(ep.record[b])
-        groups = measurement_groups(inp, cfg, r, out["pos"][b], out["vel"][b], out["att"][b], dt_aid)
+        groups = measurement_groups(
+            inp, cfg, r, out["pos"][b], out["vel"][b], out["att"][b], dt_aid, ep.w_b[b], st.b_hat[3:]
+        )
         new = gate_groups(inp, cfg, st, groups, float(ep.t[b]), r, int(rank_of[r]), jumps, gates, steps, reconv)
         infos += new
         _update_and_feedback(inp, cfg, st, groups, new, b, kf, out)
