@@ -96,3 +96,20 @@ def test_covariance_matching_brings_a_drive_with_scaled_oxts_noise_back_to_consi
     assert heading_ratio(fixed) > 2.0
     assert 0.5 <= heading_ratio(adapted) <= 1.5
     assert adapted.noise_scale[1][:, 2].mean() > 5.0  # the heading white noise was scaled up
+
+
+def test_an_offset_below_half_a_metre_is_never_an_oxts_step(synced):
+    """The issue's rule: a step only where the OXTS position departs from its own velocity integral by more than
+    max(0.5 m, 3 sigma of pos_accuracy). A 0.3 m offset that stays is held back, then re-converged to."""
+    t, rec = synced
+    bad = rec.copy()
+    bad["lat"] += np.where(t >= 20.0, 0.3, 0.0) / 111_200.0  # 0.3 m north from 20 s on, velocity unchanged
+    run = run_filter(t, bad, NavConfig())
+    assert not run.steps
+    pos = [i for i in run.innovations if i.kind == "position" and i.t >= 20.0]
+    assert pos[0].action == "rejected"  # held back first, not followed at once
+    back = next(i for i in pos if i.accepted)  # then used again (the gate admits it, or re-converged to)
+    assert back.t <= 20.0 + NavConfig().step_confirm_s + 0.2 and back.action in ("update", "reconverged")
+    big = rec.copy()
+    big["lat"] += np.where(t >= 20.0, 0.8, 0.0) / 111_200.0  # 0.8 m: a jump (pos_accuracy here ~0.045 m)
+    assert run_filter(t, big, NavConfig()).steps

@@ -71,9 +71,13 @@ class NavConfig:
     vel_corr_time_s: float = 0.2
     gate_probability: float = 0.9999
     step_confirm_s: float = 4.0
-    # OXTS jumped when, since the last accepted update, its position moved unlike its velocity integral by more
-    # than oxts_jump_m + oxts_jump_m_per_s x span (real records, one 0.1 s step: 1-10 mm)
-    oxts_jump_m: float = 0.1
+    # OXTS position checks against its own velocity integral since the last accepted update (real records, one
+    # 0.1 s step: 1-10 mm): beyond oxts_suspect_m + oxts_jump_m_per_s x span the record is held back (rejected)
+    # while the filter waits for step_confirm_s; a step is declared only beyond max(oxts_jump_m,
+    # oxts_jump_sigmas x pos_accuracy) + the span term; an excursion below that is re-converged to
+    oxts_suspect_m: float = 0.1
+    oxts_jump_m: float = 0.5
+    oxts_jump_sigmas: float = 3.0
     oxts_jump_m_per_s: float = 0.02
     # OXTS attitude corrupted when, since the last accepted attitude update, it turned unlike its own integrated
     # gyro by more than oxts_att_jump_deg + oxts_att_jump_deg_per_s x span (the 106 real drives: at most 1.85 deg

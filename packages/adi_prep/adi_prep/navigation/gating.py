@@ -131,12 +131,25 @@ def _inflate_nav(P: np.ndarray, s: float) -> np.ndarray:
     return P * d[:, None] * d[None, :]
 
 
-def _oxts_jumped(cfg: NavConfig, st: PassState, rank: int, jumps: dict[str, np.ndarray]) -> bool:
-    """The OXTS position moved unlike its own velocity integral since the last accepted position update."""
+def _oxts_departure(st: PassState, rank: int, jumps: dict[str, np.ndarray]) -> tuple[float, float]:
+    """How far the OXTS position moved unlike its own velocity integral since the last accepted position update
+    (m), and the time since then (s)."""
     cs, ts = jumps["position"], jumps["t"]
     last = st.last_ok.get("position", 0)
-    moved = float(np.linalg.norm(cs[rank] - cs[last]))
-    return moved > cfg.oxts_jump_m + cfg.oxts_jump_m_per_s * float(ts[rank] - ts[last])
+    return float(np.linalg.norm(cs[rank] - cs[last])), float(ts[rank] - ts[last])
+
+
+def _oxts_suspect(cfg: NavConfig, st: PassState, rank: int, jumps: dict[str, np.ndarray]) -> bool:
+    """The OXTS position departed from its velocity integral by more than oxts_suspect_m (+ the span term)."""
+    moved, span = _oxts_departure(st, rank, jumps)
+    return moved > cfg.oxts_suspect_m + cfg.oxts_jump_m_per_s * span
+
+
+def _oxts_jumped(cfg: NavConfig, st: PassState, rank: int, jumps: dict[str, np.ndarray]) -> bool:
+    """The departure exceeds max(oxts_jump_m, oxts_jump_sigmas x pos_accuracy) (+ the span term): a jump."""
+    moved, span = _oxts_departure(st, rank, jumps)
+    floor = max(cfg.oxts_jump_m, cfg.oxts_jump_sigmas * float(jumps["accuracy"][rank]))
+    return moved > floor + cfg.oxts_jump_m_per_s * span
 
 
 def _oxts_attitude_corrupted(cfg: NavConfig, st: PassState, rank: int, jumps: dict[str, np.ndarray]) -> bool:
@@ -182,72 +195,97 @@ def _take_step(inp: FilterInputs, st: PassState, g: MeasurementGroup, y: np.ndar
         st.P = _inflate_nav(st.P, max(1.0, d2_now / len(y)))
 
 
-def gate_groups(
-    inp: FilterInputs,
-    cfg: NavConfig,
-    st: PassState,
-    groups: list[MeasurementGroup],
-    t_k: float,
-    r: int,
-    rank: int,
-    jumps: dict[str, np.ndarray],
-    gates: dict[int, float],
-    out_steps: list[OxtsStep],
-    out_reconv: list[Reconvergence],
-) -> list[Innovation]:
-    """Decide each group (update / rejected / step / reconverged, module docstring); may widen or inflate st.P.
+@dataclass
+class GateContext:
+    """What deciding one epoch's groups needs besides the groups: the epoch, its record, the OXTS checks."""
 
-    Position, with the OXTS having jumped relative to its velocity since the last accepted update: rejected; a
-    step once rejected for step_confirm_s, or as soon as it passes the gate again after rejections (the INS
-    uncertainty grew while it coasted: the offset is still the OXTS's, not motion). Attitude failing the gate
-    after the OXTS attitude turned unlike its own gyro (a corrupted record: the OXTS attitude is its own 100 Hz
-    INS and never steps): rejected, for at most step_confirm_s, then re-converged. Position or attitude failing
-    the gate otherwise: the filter drifted and re-converges. Velocity failing the gate: rejected.
+    t_k: float
+    r: int
+    rank: int
+    jumps: dict[str, np.ndarray]
+    gates: dict[int, float]
+    out_steps: list[OxtsStep]
+    out_reconv: list[Reconvergence]
+
+
+def _suspect_position(
+    inp: FilterInputs, cfg: NavConfig, st: PassState, g: MeasurementGroup, y: np.ndarray, passes: bool, c: GateContext
+) -> str:
+    """A position record whose OXTS departed from its velocity: held back, then a step, an update or a
+    re-convergence (gate_groups)."""
+    first = st.first_reject_t.get(g.kind)
+    if first is None or not (passes or c.t_k - first >= cfg.step_confirm_s):
+        if first is None:
+            st.first_reject_t[g.kind] = c.t_k
+        return "rejected"
+    if _oxts_jumped(cfg, st, c.rank, c.jumps):
+        _take_step(inp, st, g, y)
+        c.out_steps.append(OxtsStep(c.t_k, c.r, g.kind, y.copy(), float(c.t_k - first)))
+        return "step"
+    if passes:  # the OXTS came back within the jump limit: the excursion is over
+        return "update"
+    # it stayed off, by less than a jump: the filter re-converges to it
+    c.out_reconv.append(Reconvergence(c.t_k, c.r, g.kind, float(np.linalg.norm(y)), _reconverge(st, g, y)))
+    return "reconverged"
+
+
+def _decide(
+    inp: FilterInputs, cfg: NavConfig, st: PassState, g: MeasurementGroup, y: np.ndarray, passes: bool, c: GateContext
+) -> str:
+    """The action for one group (gate_groups' docstring); may widen or inflate st.P, or widen g.R_diag."""
+    first = st.first_reject_t.get(g.kind)
+    if g.kind == "position" and _oxts_suspect(cfg, st, c.rank, c.jumps) and (not passes or first is not None):
+        return _suspect_position(inp, cfg, st, g, y, passes, c)
+    if passes:
+        return "update"
+    if (
+        g.kind == "attitude"
+        and (first is None or c.t_k - first < cfg.step_confirm_s)
+        and _oxts_attitude_corrupted(cfg, st, c.rank, c.jumps)
+    ):
+        if first is None:
+            st.first_reject_t[g.kind] = c.t_k
+        return "rejected"
+    if g.kind in ("zero-velocity", "zero-rate") or (g.kind in cfg.standstill_deweight and inp.meas.stationary[c.r]):
+        # the vehicle stands: a position or attitude record failing the gate is the OXTS solution moving
+        # (zero-velocity and zero-rate updates hold the INS), a failing zero-velocity / zero-rate update is the
+        # INS still carrying the motion or bias error of the stop; each is used with its white noise widened
+        # until it passes, so that the INS follows gradually instead of jumping (no covariance inflation;
+        # Groves §15.3.2-15.3.3)
+        g.R_diag = g.R_diag * _deweight(g, st.x, st.P, c.gates[len(y)])
+        return "deweighted"
+    if g.kind in ("position", "attitude"):
+        c.out_reconv.append(Reconvergence(c.t_k, c.r, g.kind, float(np.linalg.norm(y)), _reconverge(st, g, y)))
+        return "reconverged"
+    return "rejected"
+
+
+def gate_groups(
+    inp: FilterInputs, cfg: NavConfig, st: PassState, groups: list[MeasurementGroup], c: GateContext
+) -> list[Innovation]:
+    """Decide each group (update / rejected / step / reconverged / deweighted); may widen or inflate st.P.
+
+    Position, with the OXTS having departed from its velocity integral by more than oxts_suspect_m since the last
+    accepted update: rejected; once rejected for step_confirm_s, or as soon as it passes the gate again after
+    rejections (the INS uncertainty grew while it coasted), a step of the OXTS error if the departure is a jump
+    (beyond max(oxts_jump_m, oxts_jump_sigmas x pos_accuracy)), otherwise an update (it came back) or a
+    re-convergence (it stayed off by less than a jump). Attitude failing the gate after the OXTS attitude turned
+    unlike its own gyro (a corrupted record: the OXTS attitude is its own 100 Hz INS and never steps): rejected,
+    for at most step_confirm_s, then re-converged. While the vehicle stands: failing position / attitude and
+    zero-velocity / zero-rate groups are de-weighted. Position or attitude failing the gate otherwise: the
+    filter drifted and re-converges. Velocity failing the gate: rejected.
     """
     infos: list[Innovation] = []
     for g in groups:
         y, S, d2 = _nis(g, st.x, st.P)
-        passes = d2 <= gates[len(y)]
-        first = st.first_reject_t.get(g.kind)
-        jumped = g.kind == "position" and _oxts_jumped(cfg, st, rank, jumps)
-        if jumped and (not passes or first is not None):
-            if first is not None and (passes or t_k - first >= cfg.step_confirm_s):
-                _take_step(inp, st, g, y)
-                action = "step"
-                out_steps.append(OxtsStep(t_k, r, g.kind, y.copy(), float(t_k - first)))
-            else:
-                action = "rejected"
-                if first is None:
-                    st.first_reject_t[g.kind] = t_k
-        elif (
-            not passes
-            and g.kind == "attitude"
-            and (first is None or t_k - first < cfg.step_confirm_s)
-            and _oxts_attitude_corrupted(cfg, st, rank, jumps)
-        ):
-            action = "rejected"
-            if first is None:
-                st.first_reject_t[g.kind] = t_k
-        elif not passes and (
-            g.kind in ("zero-velocity", "zero-rate") or (g.kind in cfg.standstill_deweight and inp.meas.stationary[r])
-        ):
-            # the vehicle stands: a position or attitude record failing the gate is the OXTS solution moving
-            # (zero-velocity and zero-rate updates hold the INS), a failing zero-velocity / zero-rate update is
-            # the INS still carrying the motion or bias error of the stop; each is used with its white noise
-            # widened until it passes, so that the INS follows gradually instead of jumping (no covariance
-            # inflation; Groves §15.3.2-15.3.3)
-            g.R_diag = g.R_diag * _deweight(g, st.x, st.P, gates[len(y)])
-            action = "deweighted"
-        elif not passes and g.kind in ("position", "attitude"):
-            out_reconv.append(Reconvergence(t_k, r, g.kind, float(np.linalg.norm(y)), _reconverge(st, g, y)))
-            action = "reconverged"
-        else:
-            action = "update" if passes else "rejected"
+        action = _decide(inp, cfg, st, g, y, d2 <= c.gates[len(y)], c)
         if action != "rejected":
             st.first_reject_t[g.kind] = None
-            st.last_ok[g.kind] = rank
+            st.last_ok[g.kind] = c.rank
         infos.append(
-            Innovation(t_k, r, g.kind, y.copy(), np.diag(S).copy(), d2, action != "rejected", action, g.R_diag.copy())
+            Innovation(
+                c.t_k, c.r, g.kind, y.copy(), np.diag(S).copy(), d2, action != "rejected", action, g.R_diag.copy()
+            )
         )
     return infos
 

@@ -78,6 +78,7 @@ from adi_prep.navigation.filter_records import (
 )
 from adi_prep.navigation.frames import C_b_n_from_kitti_euler
 from adi_prep.navigation.gating import (
+    GateContext,
     MeasurementGroup,
     PassState,
     gate_groups,
@@ -393,6 +394,7 @@ def _jump_tracks(t: np.ndarray, rec: np.ndarray, inp: FilterInputs) -> tuple[np.
         "position": np.cumsum(meas.pos_residual[kept], axis=0),
         "attitude": np.cumsum(meas.att_residual[kept], axis=0),
         "t": np.asarray(t, dtype=float)[kept],
+        "accuracy": np.nan_to_num(np.asarray(rec["pos_accuracy"], dtype=float)[kept], nan=0.0),
     }
     return rank_of, jumps
 
@@ -428,7 +430,8 @@ def _forward_pass(
         groups = measurement_groups(
             inp, cfg, r, out["pos"][b], out["vel"][b], out["att"][b], dt_aid, ep.w_b[b], st.b_hat[3:]
         )
-        new = gate_groups(inp, cfg, st, groups, float(ep.t[b]), r, int(rank_of[r]), jumps, gates, steps, reconv)
+        ctx = GateContext(float(ep.t[b]), r, int(rank_of[r]), jumps, gates, steps, reconv)
+        new = gate_groups(inp, cfg, st, groups, ctx)
         infos += new
         _update_and_feedback(inp, cfg, st, groups, new, b, kf, out)
     problems = list(inp.problems)
