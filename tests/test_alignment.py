@@ -171,3 +171,26 @@ def test_align_check_on_the_real_drive_registers_better_than_oxts(real_drive_005
         assert r["ratio"] <= limit, (k, cls, r)
         assert r["high"] < 1.0, (k, cls, r)
     assert s["2"]["all"]["pairs"] == 75  # frame 77 (partial) left out
+
+
+def test_kitti_deskew_is_recorded_and_moves_the_points(real_drive_0052, tmp_path):
+    """`kitti --deskew` on real frames: recorded in params (and read back by prep_config_from_params, which
+    predict --drive uses), and the LiDAR channels differ from the plain cache while the images do not."""
+    import h5py
+
+    from adi_prep.cache.jobs import prep_config_from_params
+
+    out = {}
+    for flag in ("--deskew", "--no-deskew"):
+        path = tmp_path / f"{flag}.h5"
+        res = CliRunner().invoke(
+            adi_prep, ["kitti", "--drive", str(real_drive_0052), "--frames", "38:41", "--out", str(path), flag]
+        )
+        assert res.exit_code == 0, res.output
+        out[flag] = h5py.File(path, "r")
+    on, off = out["--deskew"], out["--no-deskew"]
+    p_on, p_off = json.loads(on.attrs["params"]), json.loads(off.attrs["params"])
+    assert p_on["deskew"] is True and p_off["deskew"] is False
+    assert prep_config_from_params(p_on).deskew and not prep_config_from_params(p_off).deskew
+    assert np.array_equal(on["rgb"][()], off["rgb"][()])
+    assert not np.array_equal(on["adi_valid"][()], off["adi_valid"][()])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -171,11 +172,19 @@ def run_and_report(fn: Callable, out: Path, **kwargs) -> None:
 )
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="Cache file (.h5).")
 @click.option("--frames", default=None, metavar="A:B", help="Frame positions A..B-1 (Python slice; default all).")
+@click.option(
+    "--deskew/--no-deskew",
+    default=False,
+    show_default=True,
+    help="Motion-compensate every scan to its trigger time with the drive's poses (recorded in the cache's "
+    "params; predict --drive applies the model's setting). Measured in docs/alignment.md.",
+)
 @adi_options
 def kitti(
     drive: Path,
     out: Path,
     frames: str | None,
+    deskew: bool,
     adi_mode: str,
     pose_source: str,
     window: str,
@@ -199,6 +208,7 @@ def kitti(
 
     check_output(out)
     config = make_config(adi_mode, pose_source, window, max_3d_dist, max_3d_dist_rel, adi_scale, timestamp_fallback)
+    config = dataclasses.replace(config, deskew=deskew)
     run_and_report(
         run_kitti,
         out,

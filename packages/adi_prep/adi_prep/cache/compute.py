@@ -20,6 +20,7 @@ from adi_prep.adi.targets import (
 from adi_prep.cache.allocator import retain_freed_memory
 from adi_prep.cache.jobs import FrameJob, PrepConfig
 from adi_prep.cache.writer import FrameRecord
+from adi_prep.geometry.deskew import ScanTwist, deskew_scan
 from adi_prep.geometry.projection import Projection, merge_projections, project_to_image, velo_to_image_matrix
 from adi_prep.readers import (
     KittiFormatError,
@@ -43,15 +44,23 @@ def _read_scan(path: Path) -> np.ndarray:
     return pts
 
 
+def _deskewed(pts: np.ndarray, key: str, job: FrameJob) -> np.ndarray:
+    """The scan motion-compensated with its twist when the job has one for it (PrepConfig.deskew)."""
+    tw = job.twists.get(key) if job.twists else None
+    if tw is None:
+        return pts
+    return deskew_scan(pts, ScanTwist(np.asarray(tw[:3]), np.asarray(tw[3:])), job.scan_period_s)
+
+
 def _read_channel(
-    candidates: list[tuple[Path, np.ndarray]], skip_bad: bool, notes: list[str], cache: dict
+    candidates: list[tuple[Path, np.ndarray]], skip_bad: bool, notes: list[str], cache: dict, job: FrameJob
 ) -> tuple[np.ndarray, np.ndarray, Path]:
     """The first readable candidate scan of a channel (only the first one unless skip_bad)."""
     for j, (path, T) in enumerate(candidates):
         key = str(path)
         try:
             if key not in cache:
-                cache[key] = _read_scan(path)
+                cache[key] = _deskewed(_read_scan(path), key, job)
             if j:
                 notes.append(f"{candidates[0][0]}: unreadable, channel uses {path} instead")
             return cache[key], T, path
@@ -90,7 +99,7 @@ def _read_scans(
     cache: dict = {} if scan_cache is None else scan_cache
     if job.channels and job.channels[0]:
         for cands in job.channels:
-            got = _read_channel(cands, skip_bad if scans else False, notes, cache)
+            got = _read_channel(cands, skip_bad if scans else False, notes, cache, job)
             scans.append(got)
     elif not job.allow_missing_scans:
         raise KittiFormatError(

@@ -40,6 +40,9 @@ class PrepConfig:
     # scan times when velodyne_points/timestamps.txt is bad: 'none' stops, 'oxts' takes the synced OXTS stamps
     # (readers.scan_times; a missing file always falls back to them, reported)
     timestamp_fallback: Literal["none", "oxts"] = "none"
+    # motion-compensate every scan to its reference time with the drive's poses (geometry.deskew): off by
+    # default, the alignment check on real 2011_09_26_0052 shows no gain at its 2.5 m/s (docs/alignment.md)
+    deskew: bool = False
     adi: AdiParams = field(default_factory=AdiParams)
     normals: NormalParams = field(default_factory=NormalParams)
     plard: PlardParams = field(default_factory=PlardParams)
@@ -64,6 +67,7 @@ class PrepConfig:
             "start_of_drive_rule": "channel k reuses the nearest existing scan after t-k (t itself at t=0)",
             "depth": "camera z of the aggregated t, t-1, t-2 points, nearest per pixel",
             "normals_method": "PCA of 3-D window neighbours, camera frame, facing the camera",
+            "deskew": self.deskew,
         }
         out.update({f"adi_{k}": v for k, v in asdict(self.adi).items()})
         out.update({f"normals_{k}": v for k, v in asdict(self.normals).items()})
@@ -85,6 +89,7 @@ def prep_config_from_params(params: dict) -> PrepConfig:
         return PrepConfig(
             adi_mode=params.get("adi_mode", "temporal"),
             pose_source=params.get("pose_source", "smoother"),
+            deskew=bool(params.get("deskew", False)),
             adi=sub("adi_", AdiParams),
             normals=sub("normals_", NormalParams),
             plard=sub("plard_", PlardParams),
@@ -139,6 +144,9 @@ class FrameJob:
     standard: bool = False  # no temporal channels available (road frame without mapping): standard ADI
     allow_missing_scans: bool = False
     drive_image_size: tuple[int, int] | None = None  # raw drives: (H, W) every image of the drive must have
+    # --deskew: scan path -> the scanner's (vx, vy, vz, wx, wy, wz) over its rotation (geometry.deskew)
+    twists: dict[str, tuple[float, ...]] | None = None
+    scan_period_s: float = 0.1
 
 
 @dataclass

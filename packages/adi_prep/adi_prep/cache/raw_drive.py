@@ -20,6 +20,7 @@ from adi_prep.cache.jobs import (
 )
 from adi_prep.cache.runner import WorkItem, fill_cache, start_summary
 from adi_prep.cache.writer import CacheWriter
+from adi_prep.geometry.deskew import scan_twists
 from adi_prep.geometry.transforms import previous_scan_indices, relative_velo_transform
 from adi_prep.readers import (
     KittiFormatError,
@@ -116,6 +117,7 @@ def drive_frame_jobs(
     if len(stamps) != len(ids):
         raise PipelineError(drive.timestamps_path("velodyne"), f"{len(stamps)} scan times for {len(ids)} frames")
     gt = drive.groundtruth if labels else None
+    twists, period = _drive_twists(drive, poses, stamps, calib) if config.deskew else (None, 0.1)
     jobs = []
     positions = list(positions)
     slots = list(range(len(positions))) if slots is None else list(slots)
@@ -123,6 +125,7 @@ def drive_frame_jobs(
         label_kind, label_path = "none", None
         if gt is not None and gt.has_road_masks():
             label_kind, label_path = "mask", gt.road_mask_path(int(ids[k]))
+        channels = _channels(drive, k, poses, calib.T_velo_imu)
         jobs.append(
             FrameJob(
                 slot=slot,
@@ -130,16 +133,39 @@ def drive_frame_jobs(
                 source=str(drive.path),
                 category="",
                 image_path=drive.image_path(int(ids[k])),
-                channels=_channels(drive, k, poses, calib.T_velo_imu),
+                channels=channels,
                 calib=calib,
                 label_kind=label_kind,
                 label_path=label_path,
                 pose=None if poses is None else poses[k],
                 timestamp_ns=int(stamps[k]),
                 drive_image_size=image_size,
+                twists=None if twists is None else _job_twists(twists, channels),
+                scan_period_s=period,
             )
         )
     return jobs
+
+
+def _drive_twists(
+    drive: RawDrive, poses: np.ndarray | None, stamps: np.ndarray, calib: FrameCalib
+) -> tuple[dict[str, tuple[float, ...]], float]:
+    """Scan path -> the scanner's twist from the drive's poses (geometry.deskew.scan_twists), and one rotation's
+    period (the median scan interval)."""
+    if poses is None or calib.T_velo_imu is None:
+        raise PipelineError(drive.path, "--deskew needs poses and the IMU-to-Velodyne calibration")
+    t = (np.asarray(stamps, dtype=np.int64) - int(stamps[0])) / 1e9
+    tw = scan_twists(poses, t, calib.T_velo_imu)
+    period = float(np.median(np.diff(t))) if len(t) > 1 else 0.1
+    ids = drive.frame_ids
+    return {
+        str(drive.velodyne_path(int(ids[i]))): tuple(float(x) for x in (*w.v, *w.w)) for i, w in enumerate(tw)
+    }, period
+
+
+def _job_twists(twists: dict[str, tuple[float, ...]], channels: list) -> dict[str, tuple[float, ...]]:
+    """The twists of the scans a job's channels may read."""
+    return {str(p): twists[str(p)] for cands in channels for p, _ in cands if str(p) in twists}
 
 
 def _select_positions(drive: RawDrive, n: int, frames: str | None, shard: str | None) -> tuple[list[int], str]:

@@ -219,7 +219,10 @@ def poses_from_run(
     t_ep = run.epochs.t
     near = np.clip(np.searchsorted(t_ep, t_scans), 0, len(t_ep) - 1)
     sol = filter_solution(run) if source == "filter" else smoother_solution(run, cov_epochs=near)
-    outside = (t_scans < t_ep[0] - 1e-6) | (t_scans > t_ep[-1] + 1e-6)
+    # a few ms past the ends is no news: scan times on the grid through the OXTS stamps (readers.scan_times)
+    # reach up to 5 ms beyond the first and last record
+    tol = 0.011
+    outside = (t_scans < t_ep[0] - tol) | (t_scans > t_ep[-1] + tol)
     far = (t_scans < t_ep[0] - MAX_EXTRAPOLATION_S) | (t_scans > t_ep[-1] + MAX_EXTRAPOLATION_S)
     if outside.any():
         clamped = f", {int(far.sum())} of them clamped at {MAX_EXTRAPOLATION_S} s" if far.any() else ""
