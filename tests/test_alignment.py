@@ -177,7 +177,6 @@ def test_kitti_deskew_is_recorded_and_moves_the_points(real_drive_0052, tmp_path
     """`kitti --deskew` on real frames: recorded in params (and read back by prep_config_from_params, which
     predict --drive uses), and the LiDAR channels differ from the plain cache while the images do not."""
     import h5py
-
     from adi_prep.cache.jobs import prep_config_from_params
 
     out = {}
