@@ -71,6 +71,9 @@ def run_benchmarks(quick: bool) -> dict[str, Any]:
     results["synth_motion"] = _section("synthetic motion, IMU and OXTS", bench_motion, quick)
     results["readers"] = _section("KITTI readers", bench_readers, quick)
     results["navigation"] = _section("navigation: OXTS vs filter vs smoother", bench_navigation, quick)
+    from roadseg_cli.benchmarks.alignment import bench_alignment
+
+    results["alignment"] = _section("poses against real scans (2011_09_26_0052)", bench_alignment, quick)
     prep = _section("preprocessing stages", bench_preprocessing, quick)
     results["preprocessing"] = prep
     stages = dict(prep["stages"])
@@ -161,6 +164,9 @@ def markdown_table(results: dict[str, Any]) -> str:
 
     lines += markdown_lines(results.get("prep_throughput"))
     lines += _engines_lines(results.get("engines")) + _streamed_lines(results.get("streamed"))
+    from roadseg_cli.benchmarks.alignment import markdown_lines as alignment_lines
+
+    lines += alignment_lines(results.get("alignment"))
     nav_table = results["navigation"].get("table_md")
     if nav_table:
         lines += ["", nav_table]

@@ -122,64 +122,22 @@ def align_check(
 
 def _run(drive_dir: Path, files, sources, frames_spec, lags, deskew):
     """Read the drive, the pose sources and the scans; the alignment report, its title and the problems."""
-    from functools import lru_cache
-
-    import numpy as np
-    from adi_prep.geometry.alignment import AlignmentConfig, check_poses
-    from adi_prep.geometry.deskew import deskew_scan, scan_twists
-    from adi_prep.navigation.ins_gnss import run_filter
-    from adi_prep.navigation.poses import drive_inputs, estimate_scan_poses, poses_from_run
+    from adi_prep.geometry.alignment import AlignmentConfig
+    from adi_prep.geometry.drive_alignment import DriveCheck, check_drive, pairs_to_check
     from adi_prep.readers.poses import read_poses_txt
     from adi_prep.readers.raw import RawDrive
 
     drive = RawDrive(drive_dir)
     if not drive.has_data("velodyne"):
         raise click.ClickException(f"{drive_dir}: no velodyne_points/data: the check needs the scans")
-    inp = drive_inputs(drive)
-    n = len(inp.t_scans)
-    poses = {
-        "oxts": estimate_scan_poses(
-            inp.t_oxts, inp.records, inp.t_scans, "oxts", scan_records=inp.scan_records
-        ).T_world_imu
-    }
-    if sources:
-        run = run_filter(inp.t_oxts, inp.records, None, inp.source_name)
-        for s in sources:
-            poses[s] = poses_from_run(run, inp.t_scans, s, t0_ns=inp.t0_ns).T_world_imu
-    for name, path in files:
-        T = read_poses_txt(path)
-        if len(T) != n:
-            raise click.ClickException(f"{path}: {len(T)} poses for {n} scans")
-        poses[name] = T
-    frames = _frames(frames_spec, n)
-    counts = [drive.velodyne_path(i).stat().st_size // 16 for i in range(n)]
-    rec = inp.scan_records
-    speed = np.hypot(np.asarray(rec["vn"], dtype=float), np.asarray(rec["ve"], dtype=float))
-    raw = lru_cache(maxsize=8)(drive.velodyne)
-    Tvi = drive.calib.T_velo_imu
-    cfg = AlignmentConfig(lags=lags)
-    period = float(np.median(np.diff(inp.t_scans))) if n > 1 else 0.1  # one rotation per scan
-    total = len(frames) * len(lags) * (len(poses) if deskew else 1)
-    with click.progressbar(length=total, label="aligning scan pairs", file=sys.stderr) as bar:
-        if not deskew:
-            rep = check_poses(raw, frames, counts, poses, Tvi, speed, "oxts", cfg, lambda: bar.update(1))
-        else:
-            rep = None
-            for name, T in poses.items():
-                tw = scan_twists(T, inp.t_scans, Tvi)
-                scan = lru_cache(maxsize=8)(lambda i, tw=tw: deskew_scan(raw(i), tw[i], period))
-                one = check_poses(scan, frames, counts, {name: T}, Tvi, speed, name, cfg, lambda: bar.update(1))
-                rep = one if rep is None else _merge(rep, one)
-            from adi_prep.geometry.alignment import summarise
-
-            rep = summarise(rep.lags, "oxts", cfg) if rep is not None else rep
-    title = f"{drive_dir.name}{' (deskewed)' if deskew else ''}"
-    return rep, title, list(inp.problems)
-
-
-def _merge(a, b):
-    """Residuals of b's sources added to a's (the same pairs)."""
-    for k, lr in b.lags.items():
-        a.lags[k].residuals.update(lr.residuals)
-    a.problems = list(dict.fromkeys(a.problems + b.problems))
-    return a
+    given = tuple((name, read_poses_txt(path)) for name, path in files)
+    check = DriveCheck(
+        sources=tuple((s, s, None) for s in sources),
+        given=given,
+        frames=_frames(frames_spec, len(drive.frame_ids)),
+        deskew=deskew,
+        config=AlignmentConfig(lags=lags),
+    )
+    with click.progressbar(length=pairs_to_check(drive, check), label="aligning scan pairs", file=sys.stderr) as bar:
+        rep, problems = check_drive(drive, check, lambda: bar.update(1))
+    return rep, f"{drive_dir.name}{' (deskewed)' if deskew else ''}", problems
