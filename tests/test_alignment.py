@@ -156,12 +156,17 @@ def test_standstill_records_on_the_real_drive(real_drive_0052):
 
 def test_align_check_on_the_real_drive_registers_better_than_oxts(real_drive_0052, tmp_path):
     """The issue's figures on real 2011_09_26_0052, through the command (thresholds: docs/alignment.md)."""
-    res = CliRunner().invoke(adi_prep, ["align-check", "--drive", str(real_drive_0052), "--out", str(tmp_path)])
+    import cv2
+
+    args = ["align-check", "--drive", str(real_drive_0052), "--out", str(tmp_path), "--adi-frames", "65"]
+    res = CliRunner().invoke(adi_prep, args)
     assert res.exit_code == 0, res.output
     assert "Traceback" not in res.output
     rep = json.loads((tmp_path / "alignment.json").read_text())
     for name in ("alignment.md", "alignment.png"):
         assert (tmp_path / name).stat().st_size > 100
+    pic = cv2.imread(str(tmp_path / "adi_65.png"))
+    assert pic.shape[1] == 1242 and pic.shape[0] > 2 * 375  # one 375-row ADI per source (oxts, smoother)
     s = rep["summary"]["smoother"]
     assert rep["summary"]["oxts"]["2"]["all"]["ratio"] == pytest.approx(1.0)
     # the issue's criteria for moving (K=2 <= 0.92) and standstill (<= 0.65) pairs; overall, the first navigation
@@ -193,3 +198,20 @@ def test_kitti_deskew_is_recorded_and_moves_the_points(real_drive_0052, tmp_path
     assert prep_config_from_params(p_on).deskew and not prep_config_from_params(p_off).deskew
     assert np.array_equal(on["rgb"][()], off["rgb"][()])
     assert not np.array_equal(on["adi_valid"][()], off["adi_valid"][()])
+
+
+def test_align_check_refuses_bad_options_cleanly(real_drive_0052, tmp_path):
+    bad = [
+        (["--poses", str(tmp_path / "none.txt")], "no such file"),
+        (["--lags", "0"], "lags must be >= 1"),
+        (["--frames", "9:3"], "0 <= A < B"),
+        (["--adi-frames", "x"], "expected frame numbers"),
+    ]
+    for extra, needle in bad:
+        res = CliRunner().invoke(
+            adi_prep, ["align-check", "--drive", str(real_drive_0052), "--out", str(tmp_path / "o"), *extra]
+        )
+        assert res.exit_code == 2 and needle in res.output and "Traceback" not in res.output, (extra, res.output)
+    assert not (tmp_path / "o").exists()  # refused before any output
+    res = CliRunner().invoke(adi_prep, ["align-check", "--drive", str(tmp_path / "nodrive"), "--out", str(tmp_path)])
+    assert res.exit_code == 1 and "no such folder" in res.output

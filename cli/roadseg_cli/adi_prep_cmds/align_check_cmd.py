@@ -78,6 +78,12 @@ def _frames(spec: str | None, n: int) -> list[int]:
     show_default=True,
     help="Motion-compensate every scan with each source's own trajectory before the check (docs/alignment.md).",
 )
+@click.option(
+    "--adi-frames",
+    default="",
+    help="Also draw the 3-channel ADI of these frames (comma-separated) once per pose source: adi_<frame>.png "
+    "(pose errors show as colour fringes).",
+)
 def align_check(
     drive_dir: Path,
     pose_files: tuple[str, ...],
@@ -86,6 +92,7 @@ def align_check(
     frames_spec: str | None,
     lags: str,
     deskew: bool,
+    adi_frames: str,
 ) -> None:
     """Compare pose sources by how well they register the drive's scans t-1, t-2 into scan t (no ground truth).
 
@@ -101,12 +108,19 @@ def align_check(
     if not lag_list or min(lag_list) < 1:
         raise click.BadParameter(f"{lags!r}: lags must be >= 1", param_hint="--lags")
     files = _parse_poses(pose_files)
+    _frames(frames_spec, 0)  # the syntax, before any output exists (the drive's length comes later)
+    try:
+        pictures = [int(x) for x in adi_frames.split(",") if x.strip()]
+    except ValueError:
+        raise click.BadParameter(
+            f"{adi_frames!r}: expected frame numbers such as 40,65", param_hint="--adi-frames"
+        ) from None
     if not drive_dir.is_dir():
         raise click.ClickException(f"{drive_dir}: no such folder")
     check_output(out_dir, "dir", "--out")
     with output_locks(out_dir / "alignment"):
         try:
-            rep, title, problems = _run(
+            rep, title, problems, check = _run(
                 drive_dir, files, sources or (() if files else ("smoother",)), frames_spec, lag_list, deskew
             )
         except (KittiFormatError, NavigationError, FileNotFoundError) as exc:
@@ -114,6 +128,8 @@ def align_check(
         from adi_prep.geometry.alignment_report import markdown, write_report
 
         paths = write_report(rep, out_dir, title)
+        for f in pictures:
+            paths[f"adi_{f}"] = _picture(drive_dir, check, f, out_dir)
     for p in problems + rep.problems:
         click.echo(f"warning: {p}", err=True)
     click.echo(markdown(rep, title))
@@ -140,4 +156,33 @@ def _run(drive_dir: Path, files, sources, frames_spec, lags, deskew):
     )
     with click.progressbar(length=pairs_to_check(drive, check), label="aligning scan pairs", file=sys.stderr) as bar:
         rep, problems = check_drive(drive, check, lambda: bar.update(1))
-    return rep, f"{drive_dir.name}{' (deskewed)' if deskew else ''}", problems
+    return rep, f"{drive_dir.name}{' (deskewed)' if deskew else ''}", problems, check
+
+
+def _picture(drive_dir: Path, check, frame: int, out_dir: Path) -> Path:
+    """adi_<frame>.png: the frame's 3-channel ADI with each pose source (cache.export.pose_comparison)."""
+    from adi_prep.cache.export import pose_comparison
+    from adi_prep.geometry.drive_alignment import drive_poses
+    from adi_prep.geometry.projection import velo_to_image_matrix
+    from adi_prep.readers.images import write_image
+    from adi_prep.readers.raw import RawDrive
+
+    drive = RawDrive(drive_dir)
+    ids = drive.frame_ids
+    if not 0 <= frame < len(ids):
+        raise click.BadParameter(f"{frame}: the drive has frames 0..{len(ids) - 1}", param_hint="--adi-frames")
+    poses, _, _, _ = drive_poses(drive, check)
+    c = drive.calib
+    img = pose_comparison(
+        lambda s: drive.velodyne(int(ids[s])),
+        poses,
+        frame,
+        c.T_velo_imu,
+        velo_to_image_matrix(c.P_rect_20, c.R_rect_00, c.T_cam0_velo_unrect),
+        c.image_size(2),
+    )
+    path = out_dir / f"adi_{frame}.png"
+    tmp = out_dir / f".tmp.adi_{frame}.png"
+    write_image(tmp, img)
+    tmp.replace(path)
+    return path

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
 import numpy as np
 from input_guard import UntrustedInputError, output_path
 
+from adi_prep.adi.formula import AdiParams
 from adi_prep.cache.reader import read_frame
 from adi_prep.cache.writer import CacheError
 
@@ -146,3 +148,28 @@ def export_pngs(cache: str | Path, i: int, out_dir: str | Path, max_depth: float
             raise OSError(f"{path}: could not be written")
         paths.append(path)
     return paths
+
+
+def pose_comparison(
+    scan: Callable[[int], np.ndarray],
+    pose_sets: dict[str, np.ndarray],
+    frame: int,
+    T_velo_imu: np.ndarray,
+    P_velo_to_img: np.ndarray,
+    size: tuple[int, int],
+    params: AdiParams | None = None,
+) -> np.ndarray:
+    """The 3-channel ADI of ``frame`` (``scan(position)`` gives t, t-1, t-2 of the drive) once per pose
+    source, stacked with a title each: static structure grey/white, pose errors and moving objects as colour
+    fringes (the 3MT paper's comparison, on the drive's own scans)."""
+    from adi_prep.adi.multi import temporal_adi
+    from adi_prep.geometry.transforms import relative_velo_transform
+
+    H, W = size
+    rows = []
+    for name, T in pose_sets.items():
+        idx = [frame, max(frame - 1, 0), max(frame - 2, 0)]
+        transforms = [relative_velo_transform(T[frame], T[s], T_velo_imu) for s in idx]
+        adi, valid, _ = temporal_adi([scan(s) for s in idx], transforms, P_velo_to_img, H, W, params)
+        rows += [legend_strip(W, [f"frame {frame}, poses: {name}"]), adi_with_legend(adi, valid)]
+    return np.vstack(rows)
