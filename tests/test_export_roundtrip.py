@@ -1,4 +1,5 @@
-"""`roadseg export`: TorchScript round trip equals the original model; ONNX gives a clear message without onnx."""
+"""`roadseg export`: the ExportedProgram (default) and TorchScript round trips equal the original model, the
+ExportedProgram loads without the project's code; ONNX gives a clear message without onnx."""
 
 from __future__ import annotations
 
@@ -30,6 +31,58 @@ def ckpt(tmp_path_factory):
     return save_atomic(model_checkpoint(build_model(cfg), conf), d / "m.pt")
 
 
+_LOAD_WITHOUT_PROJECT = """
+import importlib.abc, json, sys
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("roadseg_model", "adi_prep", "roadseg_cli", "input_guard"):
+            raise ImportError("the project is not to be imported: " + name)
+sys.meta_path.insert(0, Block())
+import torch
+torch.set_num_threads(1)  # the test process's setting (conftest one_torch_thread): the same reduction order
+extra = {"roadseg.json": ""}
+ep = torch.export.load(sys.argv[1], extra_files=extra)
+rgb = torch.load(sys.argv[2], weights_only=True)
+with torch.no_grad():
+    s, d = ep.module()(rgb)
+torch.save({"S": s, "D": d, "meta": json.loads(extra["roadseg.json"])}, sys.argv[3])
+"""
+
+
+@pytest.mark.filterwarnings("error::DeprecationWarning")
+def test_exported_program_round_trip_without_the_project(ckpt, tmp_path):
+    """The default export: an ExportedProgram that a bare torch process (the project's packages blocked) loads
+    and runs to the checkpoint's road probabilities within 1e-5, with no deprecation warning on the way."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "m.pt2"
+    r = CliRunner().invoke(roadseg, ["export", "--ckpt", str(ckpt), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert r.output.startswith("exported model written") and "outputs S, D" in r.output
+    cfg = get_config("paper-rgb-sd", backbone="hrnet_w18_small_v2")
+    model = build_model(cfg)
+    model.load_state_dict(torch.load(ckpt, weights_only=True)["model"])
+    model.eval()
+    rgb = torch.randn(1, 3, 32, 64, generator=torch.Generator().manual_seed(11))
+    torch.save(rgb, tmp_path / "in.pt")
+    res = subprocess.run(
+        [sys.executable, "-c", _LOAD_WITHOUT_PROJECT, str(out), str(tmp_path / "in.pt"), str(tmp_path / "o.pt")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert res.returncode == 0, res.stderr
+    got = torch.load(tmp_path / "o.pt", weights_only=True)
+    assert got["meta"]["inputs"] == ["rgb"] and got["meta"]["outputs"] == ["S", "D"] and got["meta"]["width"] == 64
+    with torch.no_grad():
+        ref = model(rgb, None)["final"]
+    prob = torch.softmax(got["S"], dim=1)[:, 1]
+    assert float((prob - torch.softmax(ref["S"], dim=1)[:, 1]).abs().max()) <= 1e-5
+    assert float((got["D"] - ref["D"]).abs().max()) <= 1e-4
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # torch.jit is deprecated: the format exists on request
 def test_torchscript_round_trip(ckpt, tmp_path):
     out = tmp_path / "m.ts"
     r = CliRunner().invoke(roadseg, ["export", "--ckpt", str(ckpt), "--format", "torchscript", "--out", str(out)])
@@ -64,10 +117,12 @@ class TinyNet(torch.nn.Module):
         return {"final": {"S": self.conv(rgb)}, "initial": {}}
 
 
-def test_export_refuses_a_wrong_model(tmp_path):
+@pytest.mark.parametrize("fmt", ["exported", "torchscript"])
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_export_refuses_a_wrong_model(tmp_path, fmt):
     cfg = get_config("paper-rgb-s", backbone="hrnet_w18_small_v2")
     model = TinyNet().eval()
-    rep = export_model(model, cfg, tmp_path / "ok.ts", height=64, width=128)
+    rep = export_model(model, cfg, tmp_path / "ok.ts", fmt=fmt, height=64, width=128)
     assert rep.max_abs_diff <= 1e-6 and (tmp_path / "ok.ts").is_file()
 
     class Noisy(FinalOutputs):  # eager output differs from the traced one: the check must catch it
@@ -84,7 +139,7 @@ def test_export_refuses_a_wrong_model(tmp_path):
     ex.FinalOutputs = Noisy
     try:
         with pytest.raises(ExportError, match="differs from the original"):
-            export_model(model, cfg, tmp_path / "bad.ts", height=64, width=128)
+            export_model(model, cfg, tmp_path / "bad.ts", fmt=fmt, height=64, width=128)
     finally:
         ex.FinalOutputs = orig
     assert not (tmp_path / "bad.ts").exists() and not list(tmp_path.glob("*.tmp"))

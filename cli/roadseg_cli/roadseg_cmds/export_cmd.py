@@ -1,4 +1,4 @@
-"""`roadseg export`: TorchScript / ONNX export of a checkpoint, verified against the original model."""
+"""`roadseg export`: ExportedProgram / TorchScript / ONNX export of a checkpoint, verified against the original."""
 
 from __future__ import annotations
 
@@ -12,16 +12,17 @@ from roadseg_cli.options import check_output
 @click.option(
     "--format",
     "fmt",
-    default="torchscript",
+    default="exported",
     show_default=True,
-    type=click.Choice(["torchscript", "onnx"]),
-    help="onnx needs the 'onnx' and 'onnxruntime' packages.",
+    type=click.Choice(["exported", "torchscript", "onnx"]),
+    help="exported: a torch.export ExportedProgram (.pt2), loaded by torch.export.load without this project; "
+    "torchscript: deprecated by torch, kept for older runtimes; onnx needs the 'onnx' and 'onnxruntime' packages.",
 )
-@click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="Output file (.pt / .onnx).")
+@click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="Output file (.pt2 / .pt / .onnx).")
 @click.option("--height", default=None, type=click.IntRange(32), help="Input height (default: the training height).")
 @click.option("--width", default=None, type=click.IntRange(32), help="Input width (default: the training width).")
 def export(ckpt, fmt, out, height, width) -> None:
-    """Trace the model (final outputs as a tuple in task order), save it and check it on a sample.
+    """Export the model (final outputs as a tuple in task order), save it and check it on a sample.
 
     Inputs: the model's modalities in the order (rgb, lidar), (1, 3, H, W) normalised like the training data.
     Fails if the exported model's outputs differ from the original's by more than 1e-4.

@@ -1,10 +1,15 @@
-"""Export a trained model to TorchScript (always) or ONNX (when the ``onnx`` package is installed), verified.
+"""Export a trained model as a torch.export ExportedProgram (the default), TorchScript (deprecated by torch, on
+request) or ONNX (when the ``onnx`` package is installed), verified.
 
-The exported module takes the model's inputs in the order (rgb, lidar) — only those the configuration uses —
-as (B, 3, H, W) float tensors prepared like CacheDataset does, and returns the final outputs as a tuple in the
-order of ``cfg.tasks`` (S: 2 logits, D: 1, N: 3).  After writing, the file is loaded back and run on a sample
-different from the tracing input; the export fails (and the file is removed) if any output differs from the
-original model's by more than ``tol`` (1e-4).
+An ExportedProgram (``.pt2``) loads without this project's code: ``ep = torch.export.load(path,
+extra_files={"roadseg.json": ""})`` then ``ep.module()(rgb, lidar)``; ``roadseg.json`` records the model
+configuration, the inputs, the outputs, the size and the ADI normalisation.
+
+The exported module takes the model's inputs in the order (rgb, lidar) — only those the configuration uses — as
+(1, 3, H, W) float tensors prepared like CacheDataset does (the exported program is specialised to that size),
+and returns the final outputs as a tuple in the order of ``cfg.tasks`` (S: 2 logits, D: 1, N: 3). After writing,
+the file is loaded back and run on a sample different from the tracing input; the export fails (and the file is
+removed) if any output differs from the original model's by more than ``tol`` (1e-4).
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ from torch import nn
 
 from roadseg_model.model import ModelConfig
 
-ExportFormat = Literal["torchscript", "onnx"]
+ExportFormat = Literal["exported", "torchscript", "onnx"]
 FORMATS: tuple[ExportFormat, ...] = get_args(ExportFormat)
 
 
@@ -72,7 +77,7 @@ def export_model(
     model: nn.Module,
     cfg: ModelConfig,
     out: str | Path,
-    fmt: ExportFormat = "torchscript",
+    fmt: ExportFormat = "exported",
     height: int = 384,
     width: int = 1280,
     tol: float = 1e-4,
@@ -94,26 +99,19 @@ def export_model(
     with torch.no_grad():
         expected = wrapper(*check_in)
     tmp = out.with_name(out.name + ".tmp")
+    record = {
+        "model": cfg.to_dict(),
+        "inputs": list(names),
+        "outputs": list(cfg.tasks),
+        "height": height,
+        "width": width,
+        **(meta or {}),
+    }
     try:
-        if fmt == "torchscript":
-            with torch.no_grad():
-                traced = torch.jit.trace(wrapper, trace_in, check_trace=False)
-            extra = {
-                "roadseg.json": json.dumps(
-                    {
-                        "model": cfg.to_dict(),
-                        "inputs": list(names),
-                        "outputs": list(cfg.tasks),
-                        "height": height,
-                        "width": width,
-                        **(meta or {}),
-                    }
-                )
-            }
-            torch.jit.save(traced, str(tmp), _extra_files=extra)
-            loaded = torch.jit.load(str(tmp), map_location="cpu")
-            with torch.no_grad():
-                got = tuple(loaded(*check_in))
+        if fmt == "exported":
+            got = _export_program(wrapper, trace_in, check_in, record, tmp)
+        elif fmt == "torchscript":
+            got = _export_torchscript(wrapper, trace_in, check_in, record, tmp)
         else:
             got = _export_onnx(wrapper, trace_in, check_in, names, cfg, tmp)
         diff = _max_diff(expected, got)
@@ -124,6 +122,26 @@ def export_model(
         if tmp.exists():
             tmp.unlink()
     return ExportReport(out, fmt, diff, tuple(cfg.tasks), names)
+
+
+def _export_program(wrapper: nn.Module, trace_in, check_in, record: dict, tmp: Path) -> tuple[torch.Tensor, ...]:
+    """torch.export the wrapper at the sample's size, save it with roadseg.json, load it back and run check_in."""
+    with torch.no_grad():
+        program = torch.export.export(wrapper, tuple(trace_in))
+    torch.export.save(program, str(tmp), extra_files={"roadseg.json": json.dumps(record)})
+    loaded = torch.export.load(str(tmp))
+    with torch.no_grad():
+        return tuple(loaded.module()(*check_in))
+
+
+def _export_torchscript(wrapper: nn.Module, trace_in, check_in, record: dict, tmp: Path) -> tuple[torch.Tensor, ...]:
+    """The TorchScript trace (torch deprecates torch.jit: only where asked for), saved and loaded back."""
+    with torch.no_grad():
+        traced = torch.jit.trace(wrapper, trace_in, check_trace=False)
+    torch.jit.save(traced, str(tmp), _extra_files={"roadseg.json": json.dumps(record)})
+    loaded = torch.jit.load(str(tmp), map_location="cpu")
+    with torch.no_grad():
+        return tuple(loaded(*check_in))
 
 
 def require_onnx() -> None:
