@@ -215,3 +215,14 @@ def test_align_check_refuses_bad_options_cleanly(real_drive_0052, tmp_path):
     assert not (tmp_path / "o").exists()  # refused before any output
     res = CliRunner().invoke(adi_prep, ["align-check", "--drive", str(tmp_path / "nodrive"), "--out", str(tmp_path)])
     assert res.exit_code == 1 and "no such folder" in res.output
+
+
+def test_poses_report_includes_the_alignment_check_when_the_drive_has_scans(real_drive_0052, tmp_path):
+    rep = tmp_path / "report"
+    args = ["poses", "--drive", str(real_drive_0052), "--out", str(tmp_path / "p.txt"), "--report", str(rep)]
+    res = CliRunner().invoke(adi_prep, args)
+    assert res.exit_code == 0, res.output
+    data = json.loads((rep / "alignment.json").read_text())
+    assert set(data["summary"]) == {"oxts", "filter", "smoother"}
+    assert data["summary"]["smoother"]["2"]["all"]["ratio"] < 1.0
+    assert (rep / "report.md").is_file() and (rep / "alignment.png").is_file()

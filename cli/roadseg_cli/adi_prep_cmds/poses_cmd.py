@@ -180,3 +180,17 @@ def _write_report(report_dir: Path, drive, results: dict, source: str, title: st
         gt_poses = None
     biases = (gt.accel_bias, gt.gyro_bias) if gt is not None and gt.accel_bias is not None else None
     write_pose_report(report_dir, results, gt_poses, biases, title=title, inputs=inputs)
+    if drive.has_data("velodyne"):  # the label-free check of the same poses on the drive's own scans
+        _alignment(report_dir, drive, results, title)
+
+
+def _alignment(report_dir: Path, drive, results: dict, title: str) -> None:
+    """alignment.md/.json/.png of the filter and smoother against OXTS in the report folder (docs/alignment.md)."""
+    from adi_prep.geometry.alignment_report import write_report
+    from adi_prep.geometry.drive_alignment import DriveCheck, check_drive
+
+    given = tuple((n, r.T_world_imu) for n, r in results.items() if n != "oxts")
+    check = DriveCheck(sources=(), given=given)
+    with click.progressbar(length=2 * len(drive.frame_ids), label="aligning scan pairs", file=sys.stderr) as bar:
+        rep, _ = check_drive(drive, check, lambda: bar.update(1))
+    write_report(rep, report_dir, title)
