@@ -204,7 +204,8 @@ def test_align_check_refuses_bad_options_cleanly(real_drive_0052, tmp_path):
     bad = [
         (["--poses", str(tmp_path / "none.txt")], "no such file"),
         (["--lags", "0"], "lags must be >= 1"),
-        (["--frames", "9:3"], "0 <= A < B"),
+        (["--frames", "9:3"], "selects no frame"),
+        (["--frames", "x"], "must be A:B"),
         (["--adi-frames", "x"], "expected frame numbers"),
     ]
     for extra, needle in bad:

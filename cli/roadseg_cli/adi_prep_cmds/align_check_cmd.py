@@ -26,17 +26,16 @@ def _parse_poses(values: tuple[str, ...]) -> list[tuple[str, Path]]:
 
 
 def _frames(spec: str | None, n: int) -> list[int]:
-    """Frames A:B (B exclusive, either side optional) within 0..n-1."""
-    if not spec:
-        return list(range(n))
-    a, sep, b = spec.partition(":")
+    """The positions of ``--frames A:B`` (kitti's slice semantics, cache.raw_drive.parse_frames), never empty."""
+    from adi_prep.cache.raw_drive import parse_frames
+
     try:
-        lo, hi = int(a) if a else 0, int(b) if b else n
-    except ValueError:
-        raise click.BadParameter(f"{spec!r}: expected A:B", param_hint="--frames") from None
-    if not sep or not 0 <= lo < hi:
-        raise click.BadParameter(f"{spec!r}: expected A:B with 0 <= A < B", param_hint="--frames")
-    return list(range(lo, min(hi, n)))
+        frames = list(parse_frames(spec, n))
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--frames") from None
+    if n and not frames:
+        raise click.BadParameter(f"{spec!r} selects no frame of the {n}", param_hint="--frames")
+    return frames
 
 
 @click.command("align-check")
@@ -108,7 +107,6 @@ def align_check(
     if not lag_list or min(lag_list) < 1:
         raise click.BadParameter(f"{lags!r}: lags must be >= 1", param_hint="--lags")
     files = _parse_poses(pose_files)
-    _frames(frames_spec, 0)  # the syntax, before any output exists (the drive's length comes later)
     try:
         pictures = [int(x) for x in adi_frames.split(",") if x.strip()]
     except ValueError:
@@ -117,6 +115,16 @@ def align_check(
         ) from None
     if not drive_dir.is_dir():
         raise click.ClickException(f"{drive_dir}: no such folder")
+    from adi_prep.readers.errors import KittiFormatError as _BadDrive
+    from adi_prep.readers.raw import RawDrive
+
+    try:  # every refusal before any output exists
+        n_frames = len(RawDrive(drive_dir).frame_ids)
+    except (_BadDrive, FileNotFoundError) as exc:
+        raise click.ClickException(str(exc)) from None
+    _frames(frames_spec, n_frames)
+    if any(not 0 <= f < n_frames for f in pictures):
+        raise click.BadParameter(f"{adi_frames!r}: the drive has frames 0..{n_frames - 1}", param_hint="--adi-frames")
     check_output(out_dir, "dir", "--out")
     with output_locks(out_dir / "alignment"):
         try:
