@@ -78,7 +78,7 @@ def test_literal_option_types_list_exactly_the_accepted_values():
     assert get_args(InputMode) == INPUTS == ("rgb", "lidar", "rgb+lidar")
     assert get_args(AdiMode) == ADI_MODES == ("temporal", "standard")
     assert get_args(Task) == tuple(TASK_CHANNELS) == ("S", "D", "N")
-    assert FORMATS == ("torchscript", "onnx")
+    assert FORMATS == ("exported", "torchscript", "onnx")
     assert ENGINES[:5] == ("eager", "folded", "channels_last", "bf16", "compiled")
     with pytest.raises(ValueError, match="adi_mode must be one of"):
         ModelConfig("x", "rgb", tasks=("S",), aux_tasks=("S",), adi_mode="plard")  # type: ignore[arg-type]
