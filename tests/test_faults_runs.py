@@ -19,7 +19,7 @@ import h5py
 import pytest
 import torch
 from adi_prep._testing.fakedrive import FakeDriveConfig, write_fake_drive
-from fault_support import clean_error, no_traceback, run
+from fault_support import clean_error, no_traceback, run, snapshot
 from roadseg_cli.adi_prep_main import main as adi_prep
 from roadseg_cli.roadseg_main import main as roadseg
 from roadseg_model._testing.toy_cache import toy_frames, write_cache
@@ -437,3 +437,92 @@ def test_a_read_only_output_folder_is_refused_up_front(raw_sample_drive, small_c
     assert res.returncode == 1 and "Traceback" not in text, text
     assert str(ro) in text and "read-only for this user" in text, text
     assert list(ro.iterdir()) == []
+
+
+# ---- second pass 8: `train --resume` refuses options and caches that differ from the run's ----------------------
+
+
+def _with_params(path: Path, **params) -> Path:
+    """Set a cache's recorded preprocessing parameters (its ``params`` attribute)."""
+    import json
+
+    with h5py.File(path, "a") as f:
+        f.attrs["params"] = json.dumps(params)
+    return path
+
+
+def _tiny(train: Path, val: Path, out: Path, epochs: int = 2) -> list:
+    from fault_support import tiny_train_args
+
+    args = tiny_train_args(train, val, out)
+    args[args.index("--epochs") + 1] = str(epochs)
+    return args + ["--max-steps-per-epoch", "1", "--precise-bn-batches", "0"]
+
+
+@pytest.fixture(scope="module")
+def two_epoch_run(tmp_path_factory):
+    """A finished 2-epoch tiny run on caches recorded as temporal-ADI caches, and a standard-ADI training cache."""
+    import shutil
+
+    d = tmp_path_factory.mktemp("resume")
+    tr = _with_params(write_cache(d / "train.h5", toy_frames(2, 32, 64, seed=0)), adi_mode="temporal")
+    va = _with_params(write_cache(d / "val.h5", toy_frames(2, 32, 64, seed=1)), adi_mode="temporal")
+    std = d / "standard.h5"
+    shutil.copy(tr, std)
+    _with_params(std, adi_mode="standard")
+    res = run(roadseg, *_tiny(tr, va, d / "run"))
+    assert res.exit_code == 0, res.output
+    return tr, va, std, d / "run"
+
+
+def _copy_run(run_dir: Path, tmp_path: Path) -> Path:
+    import shutil
+
+    return Path(shutil.copytree(run_dir, tmp_path / "run"))
+
+
+@pytest.mark.parametrize(
+    "option",
+    [("--config", "paper-lidar-s"), ("--backbone", "hrnet_w18"), ("--height", "64"), ("--lr", "0.001")]
+    + [("--batch-size", "2")],
+    ids=lambda o: o[0],
+)
+def test_resume_refuses_an_option_that_differs_from_the_run(two_epoch_run, tmp_path, option):
+    tr, va, _, run_dir = two_epoch_run
+    out = _copy_run(run_dir, tmp_path)
+    args = _tiny(tr, va, out, epochs=3)
+    if option[0] in args:
+        args[args.index(option[0]) + 1] = option[1]
+    else:
+        args += list(option)
+    before = snapshot(out)
+    res = run(roadseg, *args, "--resume")
+    clean_error(res, "--resume refused", f"{option[0]} {option[1]}", str(out / "last.pt"))
+    assert snapshot(out) == before, "a refused resume wrote into the run"
+
+
+def test_resume_refuses_caches_preprocessed_otherwise(two_epoch_run, tmp_path):
+    import json
+
+    _, va, std, run_dir = two_epoch_run
+    out = _copy_run(run_dir, tmp_path)
+    before = snapshot(out)
+    res = run(roadseg, *_tiny(std, va, out, epochs=3), "--resume")
+    clean_error(res, "--resume refused", str(std), "adi_mode", "'temporal' (checkpoint) vs 'standard' (here)")
+    assert snapshot(out) == before
+    assert json.loads((out / "config.json").read_text())["preprocessing"]["adi_mode"] == "temporal"
+
+
+def test_resume_never_rewrites_the_recorded_epochs(two_epoch_run, tmp_path):
+    import json
+
+    tr, va, _, run_dir = two_epoch_run
+    out = _copy_run(run_dir, tmp_path)
+    before = snapshot(out)
+    res = run(roadseg, *_tiny(tr, va, out, epochs=1), "--resume")
+    clean_error(res, "--epochs 1", "may only extend")
+    assert snapshot(out) == before
+    assert json.loads((out / "config.json").read_text())["train"]["epochs"] == 2
+    res = run(roadseg, *_tiny(tr, va, out, epochs=3), "--workers", "0", "--resume")  # extending is allowed
+    assert res.exit_code == 0, res.output
+    assert json.loads((out / "config.json").read_text())["train"]["epochs"] == 3

@@ -30,6 +30,18 @@ def _progress_bar(total: int, label: str):
     return _Bar()
 
 
+def _explicit(ctx: click.Context, names: dict[str, str], values: dict) -> dict:
+    """{setting: value} of the options the user set (command line or environment), not left at their default."""
+    from click.core import ParameterSource
+
+    given = {}
+    for param, setting in names.items():
+        src = ctx.get_parameter_source(param)
+        if src in (ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT):
+            given[setting] = values[param]
+    return given
+
+
 @click.command("train")
 @click.option(
     "--train",
@@ -98,12 +110,28 @@ def _progress_bar(total: int, label: str):
     "(HRNet's BN momentum 0.01 lags in short runs); 0 = off.",
 )
 @click.option(
-    "--resume", is_flag=True, help="Continue the run in --out from its last.pt (exactly; --epochs may be raised)."
+    "--resume",
+    is_flag=True,
+    help="Continue the run in --out from its last.pt exactly: --epochs may be raised (never lowered), --workers "
+    "and --checkpoint-every may change; any other option given with another value than the run's, or training "
+    "caches preprocessed otherwise than the run's, is refused.",
 )
 @click.option("--device", default=None, type=click.Choice(["cpu", "cuda"]), help="Default: CUDA when available.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
+@click.pass_context
 def train(
-    train_caches, val_caches, config_name, run_dir, backbone, pretrained, alpha, resume, device, quiet, **train_opts
+    ctx: click.Context,
+    train_caches,
+    val_caches,
+    config_name,
+    run_dir,
+    backbone,
+    pretrained,
+    alpha,
+    resume,
+    device,
+    quiet,
+    **train_opts,
 ) -> None:
     """Train with Adam + poly schedule, validating each epoch with the KITTI devkit metrics.
 
@@ -126,6 +154,10 @@ def train(
         model_cfg, tcfg = train_settings(config_name, resume, backbone, alpha, **train_opts)
     except ValueError as exc:
         raise click.ClickException(str(exc)) from exc
+    names = {"config_name": "config", "backbone": "backbone", "alpha": "alpha", "pretrained": "pretrained"}
+    names.update({k: k for k in train_opts})
+    values = dict(train_opts, config_name=config_name, backbone=backbone, alpha=alpha, pretrained=pretrained)
+    given = _explicit(ctx, names, values)
     lock = run_lock(Path(run_dir) / "run")
     try:
         result = run_train(
@@ -139,6 +171,7 @@ def train(
             progress=_progress_bar if not quiet else False,
             log=click.echo,
             device=device,
+            given=given,
         )
     except (TrainingError, CheckpointError, DataError, PretrainedLoadError) as exc:
         raise click.ClickException(str(exc)) from exc

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from roadseg_model.model import ModelConfig, get_config
@@ -65,4 +67,73 @@ def train_settings(
     return model_cfg, TrainConfig(**train)
 
 
-__all__ = ["TrainConfig", "TrainingError", "TrainingInterrupted", "train_settings"]
+#: TrainConfig fields a resume keeps from the checkpoint: given with another value, --resume is refused
+FIXED_ON_RESUME = (
+    "batch_size",
+    "lr",
+    "weight_decay",
+    "seed",
+    "amp",
+    "height",
+    "width",
+    "flip",
+    "max_steps_per_epoch",
+    "precise_bn_batches",
+)
+#: TrainConfig fields a resume takes from the command line when given (they do not change the training maths)
+FREE_ON_RESUME = ("workers", "checkpoint_every")
+
+
+def _option(name: str) -> str:
+    """The command-line spelling of a setting ('batch_size' -> '--batch-size')."""
+    return "--" + name.replace("_", "-")
+
+
+def _model_conflicts(saved_model: Mapping[str, Any], given: Mapping[str, Any]) -> list[str]:
+    """The model options in ``given`` (config, backbone, alpha) that differ from the checkpoint's model."""
+    out = []
+    for opt, key in (("config", "name"), ("backbone", "backbone"), ("alpha", "alpha")):
+        if opt in given and given[opt] is not None and given[opt] != saved_model.get(key):
+            out.append(f"--{opt} {given[opt]} (the run's: {saved_model.get(key)})")
+    return out
+
+
+def _same_file(a: Any, b: Any) -> bool:
+    """Two optional paths naming the same file (resolved), or both None."""
+    if a is None or b is None:
+        return a is None and b is None
+    return Path(str(a)).resolve() == Path(str(b)).resolve()
+
+
+def resume_conflicts(saved: Mapping[str, Any], given: Mapping[str, Any]) -> list[str]:
+    """The options set explicitly (``given``: name -> value) that a resume of the run ``saved`` (its config) refuses.
+
+    Refused: another model (--config, --backbone, --alpha), another --pretrained, any FIXED_ON_RESUME setting with
+    another value, and --epochs below the run's (--epochs may only extend a run). Each as '--lr 0.001 (the run's:
+    0.0001)'.
+    """
+    out = _model_conflicts(saved.get("model", {}), given)
+    if (
+        "pretrained" in given
+        and given["pretrained"] is not None
+        and not _same_file(given["pretrained"], saved.get("pretrained"))
+    ):
+        out.append(f"--pretrained {given['pretrained']} (the run's: {saved.get('pretrained')})")
+    train = saved.get("train", {})
+    for key in FIXED_ON_RESUME:
+        if key in given and key in train and given[key] != train[key]:
+            out.append(f"{_option(key)} {given[key]} (the run's: {train[key]})")
+    if "epochs" in given and "epochs" in train and given["epochs"] < train["epochs"]:
+        out.append(f"--epochs {given['epochs']} (the run's: {train['epochs']}; --epochs may only extend a run)")
+    return out
+
+
+__all__ = [
+    "FIXED_ON_RESUME",
+    "FREE_ON_RESUME",
+    "TrainConfig",
+    "TrainingError",
+    "TrainingInterrupted",
+    "resume_conflicts",
+    "train_settings",
+]

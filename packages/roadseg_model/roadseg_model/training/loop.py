@@ -24,7 +24,7 @@ import dataclasses
 import json
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -52,7 +52,13 @@ from roadseg_model.training.checkpoint import (
     save_atomic,
     set_rng_state,
 )
-from roadseg_model.training.config import TrainConfig, TrainingError, TrainingInterrupted
+from roadseg_model.training.config import (
+    FREE_ON_RESUME,
+    TrainConfig,
+    TrainingError,
+    TrainingInterrupted,
+    resume_conflicts,
+)
 from roadseg_model.training.control import SkippingBatchSampler, StopRequest, poly_factor, seed_everything, worker_init
 from roadseg_model.training.distributed import DistInfo, any_rank, barrier, setup_distributed
 from roadseg_model.training.precise_bn import calibration_batches, dataset_loader, recalibrate_batchnorm
@@ -125,8 +131,13 @@ def _restore_settings(
     run_dir: Path,
     resume: bool,
     say: Callable[[str], None],
+    given: Mapping[str, Any] | None = None,
 ) -> tuple[ModelConfig, TrainConfig, AdiNorm | None, dict[str, Any] | None]:
-    """(model config, train config, ADI norm, last.pt or None): from last.pt with ``resume``, else as given."""
+    """(model config, train config, ADI norm, last.pt or None): from last.pt with ``resume``, else as given.
+
+    ``given``: the options the user set explicitly; a resume refuses those that differ from last.pt's
+    (config.resume_conflicts) and takes the FREE_ON_RESUME ones.
+    """
     last_path = run_dir / "last.pt"
     if not resume:
         if last_path.exists():
@@ -135,11 +146,21 @@ def _restore_settings(
     if not last_path.is_file():
         raise TrainingError(f"{last_path}: nothing to resume (no last.pt in the run directory)")
     ck = load_checkpoint(last_path)
+    # without ``given`` (a library call) tcfg.epochs is the requested length; from the CLI, --epochs when given
+    given = {"epochs": tcfg.epochs} if given is None else dict(given)
     try:
         saved = ck["config"]
+        conflicts = resume_conflicts(saved, given)
+        if conflicts:
+            raise TrainingError(
+                f"{last_path}: --resume refused: {'; '.join(conflicts)} differ(s) from the run's settings "
+                "(a resume continues the run as it was; use another --out for a new run)"
+            )
         model_cfg = ModelConfig.from_dict(saved["model"])
         saved_train = dict(saved["train"])
-        saved_train["epochs"] = tcfg.epochs  # the only setting a resume may change: train longer
+        # a resume may train longer (never shorter: refused above) and change what does not touch the maths
+        saved_train["epochs"] = int(given.get("epochs", saved_train["epochs"]))
+        saved_train.update({k: given[k] for k in FREE_ON_RESUME if k in given})
         tcfg = TrainConfig(**saved_train)
         adi_norm = AdiNorm.from_dict(saved["adi_norm"]) if saved.get("adi_norm") else None
     except (KeyError, TypeError, ValueError) as exc:
@@ -186,11 +207,16 @@ def _run_config(
 ) -> dict[str, Any]:
     """The run's config.json (stored in every checkpoint too), with the training caches' preprocessing contract."""
     try:
-        preprocessing = (ck["config"].get("preprocessing") if ck is not None else None) or training_contract(
-            train_paths
-        )
+        here = training_contract(train_paths)
     except PreprocessingMismatch as exc:
         raise TrainingError(str(exc)) from None
+    preprocessing = (ck["config"].get("preprocessing") if ck is not None else None) or here
+    diff = differences(preprocessing, here)
+    if diff:  # a resume on caches preprocessed otherwise than the run's (e.g. standard ADIs for a temporal run)
+        raise TrainingError(
+            f"{train_paths[0]}: --resume refused: the training caches are preprocessed differently from the "
+            f"run's checkpoint ({describe(diff).replace('(model)', '(checkpoint)')})"
+        )
     for vp in val_paths:
         vdiff = differences(preprocessing, cache_contract(vp))
         if vdiff:
@@ -417,12 +443,16 @@ def train(
     progress: Progress = True,
     log: Callable[[str], None] = print,
     device: str | None = None,
+    given: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Train (or continue with ``resume``) a run in ``run_dir``; returns {'epochs', 'best_maxf', 'history'}."""
+    """Train (or continue with ``resume``) a run in ``run_dir``; returns {'epochs', 'best_maxf', 'history'}.
+
+    ``given``: the options set explicitly (name -> value); a resume refuses those that differ from last.pt's.
+    """
     info = setup_distributed(device)
     run_dir = Path(run_dir)
     say = log if info.is_main else (lambda _msg: None)
-    model_cfg, tcfg, adi_norm, ck = _restore_settings(model_cfg, tcfg, train_paths, run_dir, resume, say)
+    model_cfg, tcfg, adi_norm, ck = _restore_settings(model_cfg, tcfg, train_paths, run_dir, resume, say, given)
     if info.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
     barrier(info)
