@@ -21,6 +21,18 @@ def _progress(label: str, total: int):
     return click.progressbar(length=total, label=f"{label:22s}", file=sys.stderr, show_pos=True, show_eta=True)
 
 
+def _refuse_no_match(report, raw_root: Path, out: Path) -> None:
+    """ClickException when no road frame matched (a wrong --raw-root): the mapping would map nothing."""
+    if any(m.verdict == "matched" for m in report.matches):
+        return
+    for m in report.matches[:5]:
+        click.echo(m.comment(), err=True)
+    raise click.ClickException(
+        f"{raw_root}: no road frame matched a raw frame under this --raw-root ({report.summary()}); "
+        f"wrong raw root? ({out} not written)"
+    )
+
+
 @click.command("match-road")
 @click.option(
     "--road-root",
@@ -105,6 +117,7 @@ def match_road(
             + (f" --velodyne-root {velodyne_root}" if velodyne_root else "")
             + f" --min-score {min_score:g}"
         ]
+        _refuse_no_match(report, raw_root, out)
         write_match_file(out, report, header)
     except (KittiFormatError, OSError) as exc:
         raise click.ClickException(str(exc)) from None

@@ -227,6 +227,26 @@ def _road_params(config: PrepConfig, road_root, split: str, raw_root, mapping, s
     }
 
 
+def _check_mapped(mapping, mapping_d: dict, kitti_split: str, split: str, frames: list, config: PrepConfig) -> str:
+    """'' when the mapping ties frames of the split to raw drives; a note when it maps none of a test split (or no
+    mapping was given); PipelineError when temporal ADIs were asked for a train/val split and no frame is mapped."""
+    if config.adi_mode != "temporal":
+        return ""
+    if mapping is None:
+        return f"no --mapping: all {len(frames)} frames get single-scan (standard) ADIs"
+    mapped = sum((kitti_split, f.name) in mapping_d for f in frames)
+    if mapped:
+        return ""
+    what = f"the mapping maps none of the {len(frames)} frames of split {split!r} ({len(mapping_d)} mapping lines)"
+    if split == "test":  # the paper's own test set: single-scan ADIs where no raw drive is known
+        return f"{mapping}: {what}: all get single-scan (standard) ADIs"
+    raise PipelineError(
+        Path(mapping),
+        f"{what}: temporal ADIs (--adi temporal, the default) need mapped frames; check --mapping / --raw-root, "
+        "or pass --adi standard for single-scan ADIs",
+    )
+
+
 def run_road(
     road_root: str | Path,
     out: str | Path,
@@ -248,6 +268,7 @@ def run_road(
     if (raw_root is None) != (mapping is None):
         raise PipelineError(Path(str(mapping or raw_root)), "--raw-root and --mapping go together")
     dataset, mapping_d, frames, problems, shard_s = _road_frames(road_root, split, mapping, shard, skip_bad)
+    unmapped_note = _check_mapped(mapping, mapping_d, dataset.split, split, frames, config)
     H, W = _road_size(frames)
     drives = _MappedDrives(raw_root, config, problems)
     jobs = _road_jobs(frames, mapping_d, dataset, drives, allow_missing_scans, skip_bad)
@@ -265,6 +286,8 @@ def run_road(
         compression=compression,
     )
     summary = start_summary(out, writer, len(frames), problems)
+    if unmapped_note:
+        summary.notes.append(unmapped_note)
     n_temporal = sum(not j.standard for j in jobs)
     if n_temporal and config.adi_mode == "temporal":
         summary.notes.append(

@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from adi_prep.readers.errors import KittiMissingError
+from adi_prep.readers.errors import KittiFormatError, KittiMissingError
 from adi_prep.readers.road import RoadFrame, write_road_mapping
 from adi_prep.readers.road_match.candidates import select_candidates, verify
 from adi_prep.readers.road_match.config import (
@@ -91,6 +91,13 @@ def match_road(
         raise KittiMissingError(velodyne_root, "road velodyne folder not found")
     frames = road_frames(road_root)
     dates, problems = discover_raw_dates(raw_root)
+    if not dates:  # an empty or wrong raw root: nothing could ever match
+        why = f" ({problems[0]}{f'; and {len(problems) - 1} more' if len(problems) > 1 else ''})" if problems else ""
+        raise KittiFormatError(
+            raw_root,
+            "no raw drives under the raw root (expected <date>/calib_*.txt and <date>/<date>_drive_NNNN_sync/): "
+            f"an empty or wrong --raw-root{why}",
+        )
     with worker_pool(workers) as pool:  # one pool for the whole run: spawning costs ~0.5 s a process
         return _match_road(frames, dates, problems, velodyne_root, cfg, pool, cache_path, progress, t0)
 
