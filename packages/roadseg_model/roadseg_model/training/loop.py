@@ -147,7 +147,7 @@ def _restore_settings(
         raise TrainingError(f"{last_path}: nothing to resume (no last.pt in the run directory)")
     ck = load_checkpoint(last_path)
     # without ``given`` (a library call) tcfg.epochs is the requested length; from the CLI, --epochs when given
-    given = {"epochs": tcfg.epochs} if given is None else dict(given)
+    given = dict(given) if given is not None else {"epochs": tcfg.epochs}
     try:
         saved = ck["config"]
         conflicts = resume_conflicts(saved, given)
@@ -159,7 +159,7 @@ def _restore_settings(
         model_cfg = ModelConfig.from_dict(saved["model"])
         saved_train = dict(saved["train"])
         # a resume may train longer (never shorter: refused above) and change what does not touch the maths
-        saved_train["epochs"] = int(given.get("epochs", saved_train["epochs"]))
+        saved_train["epochs"] = int(given["epochs"]) if "epochs" in given else int(saved_train["epochs"])
         saved_train.update({k: given[k] for k in FREE_ON_RESUME if k in given})
         tcfg = TrainConfig(**saved_train)
         adi_norm = AdiNorm.from_dict(saved["adi_norm"]) if saved.get("adi_norm") else None
