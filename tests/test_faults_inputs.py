@@ -367,3 +367,68 @@ def test_a_png_declaring_a_huge_image_stops_match_road_naming_the_file(road_worl
     res = run(adi_prep, "match-road", "--road-root", road, "--raw-root", road_world, "--out", out, "--workers", "1")
     clean_error(res, str(image), "PNG header", "over the limit")
     assert written_outside(tmp_path, out.parent, before) == []
+
+
+# ---- second pass 6: an empty or wrong raw root, or a mapping that maps nothing, is not silently standard ADIs ----
+
+
+@pytest.mark.parametrize("which", ["empty", "the road folder"])
+def test_match_road_refuses_an_empty_or_wrong_raw_root(road_world, tmp_path, which):
+    raw = tmp_path / "empty" if which == "empty" else road_world / "data_road"
+    raw.mkdir(exist_ok=True)
+    out = tmp_path / "mapping.txt"
+    res = run(adi_prep, "match-road", "--road-root", road_world / "data_road", "--raw-root", raw, "--out", out)
+    clean_error(res, str(raw), "no raw drives", "--raw-root")
+    assert not out.exists()
+
+
+def _mapping_of_other_frames(road_world: Path, tmp_path: Path) -> Path:
+    """A mapping whose lines name only frames that are not in the data_road set."""
+    lines = [ln for ln in (road_world / "data_road" / "road_mapping.txt").read_text().splitlines() if ln.strip()]
+    rows = [ln.split() for ln in lines if not ln.startswith("#")]
+    m = tmp_path / "other.txt"
+    m.write_text("".join(f"{r[0]} {r[1].split('_')[0]}_{900 + i:06d} {r[2]} {r[3]}\n" for i, r in enumerate(rows)))
+    return m
+
+
+def test_road_with_a_mapping_that_maps_no_frame_refuses_temporal_adis(road_world, tmp_path):
+    m = _mapping_of_other_frames(road_world, tmp_path)
+    out = tmp_path / "out" / "train.h5"
+    args = ["road", "--road-root", road_world / "data_road", "--raw-root", road_world, "--mapping", m]
+    res = run(adi_prep, *args, "--split", "train", "--out", out)
+    clean_error(res, str(m), "maps none of the", "--adi standard")
+    assert not out.parent.exists() or list(out.parent.iterdir()) == []
+    # the test split (which real KITTI cannot map) is written with single-scan ADIs, and says so
+    res = run(adi_prep, *args, "--split", "test", "--out", tmp_path / "test.h5")
+    assert res.exit_code == 0, res.output
+    assert "maps none of the" in res.output and "single-scan (standard) ADIs" in res.output, res.output
+
+
+_TINY_PAPER = ["--backbone", "hrnet_w18_small_v2", "--epochs", "1", "--height", "64", "--width", "192"] + [
+    "--batch-size",
+    "2",
+    "--workers",
+    "0",
+    "--max-steps-per-epoch",
+    "1",
+    "--device",
+    "cpu",
+]
+
+
+@pytest.mark.parametrize("which", ["--raw EMPTY", "--mapping of no frame"])
+def test_paper_refuses_a_temporal_configuration_without_raw_drives(road_world, tmp_path, which):
+    from roadseg_cli.roadseg_main import main as roadseg
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    out = tmp_path / "out"
+    extra = ["--raw", empty]
+    if which != "--raw EMPTY":
+        extra = ["--mapping", _mapping_of_other_frames(road_world, tmp_path)]
+    res = run(roadseg, "paper", "--kitti", road_world, "--out", out, *extra, *_TINY_PAPER)
+    if which == "--raw EMPTY":
+        clean_error(res, str(empty), "--raw holds no raw drives", "temporal configuration paper-fusion-sd-n")
+    else:
+        clean_error(res, "--mapping maps no training frame", "temporal configuration paper-fusion-sd-n")
+    assert not out.exists()

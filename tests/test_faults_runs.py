@@ -9,6 +9,7 @@ The signal cases run real processes (marked slow: `make faults` runs them, `make
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -526,3 +527,176 @@ def test_resume_never_rewrites_the_recorded_epochs(two_epoch_run, tmp_path):
     res = run(roadseg, *_tiny(tr, va, out, epochs=3), "--workers", "0", "--resume")  # extending is allowed
     assert res.exit_code == 0, res.output
     assert json.loads((out / "config.json").read_text())["train"]["epochs"] == 3
+
+
+# ---- second pass 5: `roadseg paper` records each step's inputs; a rerun with others is refused (or --redo) -------
+
+PAPER_TINY = ["--backbone", "hrnet_w18_small_v2", "--epochs", "1", "--height", "64", "--width", "192"] + [
+    "--batch-size",
+    "2",
+    "--workers",
+    "0",
+    "--max-steps-per-epoch",
+    "1",
+    "--device",
+    "cpu",
+]
+
+
+def _synth_kitti(root: Path) -> Path:
+    kitti = root / "kitti"
+    res = run(adi_prep, "synth", "--out", kitti, "--frames", "20", "--size", "small", "--road", "--road-frames", "3")
+    assert res.exit_code == 0, res.output
+    return kitti
+
+
+def _paper(kitti: Path, out: Path, *extra) -> list[str]:
+    return ["paper", "--kitti", str(kitti), "--out", str(out), *PAPER_TINY, *[str(e) for e in extra]]
+
+
+def _with_option(args: list[str], option: str, value: str) -> list[str]:
+    args = list(args)
+    if option in args:
+        args[args.index(option) + 1] = value
+    else:
+        args += [option, value]
+    return args
+
+
+def _zip_names(path: Path) -> list[str]:
+    import zipfile
+
+    with zipfile.ZipFile(path) as z:
+        return sorted(z.namelist())
+
+
+@pytest.fixture(scope="module")
+def paper_done(tmp_path_factory):
+    """A finished tiny `roadseg paper` run on a synthetic KITTI folder (3 road frames a category, 1 test)."""
+    root = tmp_path_factory.mktemp("paper")
+    kitti = _synth_kitti(root)
+    out = root / "out"
+    res = run(roadseg, *_paper(kitti, out))
+    assert res.exit_code == 0, res.output
+    assert _zip_names(out / "submission_bev.zip") == ["um_road_000000.png", "umm_road_000000.png", "uu_road_000000.png"]
+    return kitti, out
+
+
+def _other_mapping(out: Path, tmp_path: Path) -> Path:
+    lines = (out / "road_mapping.txt").read_text().splitlines()
+    drop = next(i for i, ln in enumerate(lines) if ln.startswith("training "))
+    m = tmp_path / "mapping.txt"
+    m.write_text("\n".join(lines[:drop] + lines[drop + 1 :]) + "\n")
+    return m
+
+
+def _other_raw(kitti: Path, tmp_path: Path) -> Path:
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    for date in kitti.glob("20*_*_*"):
+        (raw / date.name).symlink_to(date, target_is_directory=True)
+    return raw
+
+
+@pytest.mark.parametrize(
+    "option",
+    ["--config", "--backbone", "--height", "--width", "--mapping", "--raw"],
+)
+def test_paper_rerun_with_another_option_is_refused_naming_it(paper_done, tmp_path, option):
+    kitti, out = paper_done
+    value = {
+        "--config": "paper-lidar-sd-n",
+        "--backbone": "hrnet_w18",
+        "--height": "32",
+        "--width": "128",
+        "--mapping": lambda: str(_other_mapping(out, tmp_path)),
+        "--raw": lambda: str(_other_raw(kitti, tmp_path)),
+    }[option]
+    value = value() if callable(value) else value
+    before = snapshot(out)
+    res = run(roadseg, *_with_option(_paper(kitti, out), option, value))
+    clean_error(res, "was made with other inputs than now", option, "--redo")
+    assert snapshot(out) == before, "a refused rerun wrote into the work folder"
+
+
+def test_paper_rerun_after_a_test_frame_is_removed_is_refused(paper_done, tmp_path):
+    kitti, out = paper_done
+    moved = []
+    try:
+        for f in (kitti / "data_road" / "testing").rglob("uu_000000*"):
+            moved.append((f, Path(shutil.move(f, tmp_path / f"{len(moved)}_{f.name}"))))
+        assert moved
+        before = snapshot(out)
+        res = run(roadseg, *_paper(kitti, out))
+        clean_error(res, "was made with other inputs than now", str(kitti / "data_road"), "--redo")
+        assert snapshot(out) == before
+    finally:
+        for orig, now in moved:
+            shutil.move(now, orig)
+
+
+@pytest.mark.slow
+def test_paper_redo_after_a_test_frame_is_removed_zips_exactly_the_test_frames(tmp_path):
+    kitti = _synth_kitti(tmp_path)
+    out = tmp_path / "out"
+    assert run(roadseg, *_paper(kitti, out)).exit_code == 0
+    for f in (kitti / "data_road" / "testing").rglob("uu_000000*"):
+        f.unlink()
+    res = run(roadseg, *_paper(kitti, out), "--redo")
+    assert res.exit_code == 0, res.output
+    assert _zip_names(out / "submission_bev.zip") == ["um_road_000000.png", "umm_road_000000.png"]
+
+
+# ---- second pass 7: Ctrl-C / SIGTERM on `paper` reaches the trainer, which saves the step; the rerun resumes ----
+
+
+def _catches_sigterm(pid: int) -> bool:
+    """The process has a SIGTERM handler installed (the training loop's StopRequest: training has started)."""
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            caught = next(int(ln.split()[1], 16) for ln in fh if ln.startswith("SigCgt:"))
+    except (OSError, StopIteration):
+        return False
+    return bool(caught & (1 << (signal.SIGTERM - 1)))
+
+
+def _trainer_of(pid: int) -> int | None:
+    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout.split()
+    for c in out:
+        try:
+            cmd = Path(f"/proc/{c}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"roadseg_cli.roadseg_main" in cmd and b"train" in cmd:
+            return int(c)
+    return None
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=lambda s: s.name)
+def test_a_signal_to_paper_reaches_the_trainer_which_saves_the_step(paper_done, tmp_path, sig):
+    kitti, done = paper_done
+    out = tmp_path / "out"
+    shutil.copytree(done, out, ignore=shutil.ignore_patterns("run", "run.inputs.json", "pred", "submission_bev.zip"))
+    cmd = [sys.executable, "-m", "roadseg_cli.roadseg_main", *_paper(kitti, out)]
+    cmd = _with_option(_with_option(cmd, "--batch-size", "1"), "--max-steps-per-epoch", "6")
+    proc = _start(cmd)
+    trainer: list[int] = []
+
+    def training() -> bool:
+        t = _trainer_of(proc.pid)
+        if t is not None:
+            trainer[:] = [t]
+        return t is not None and _catches_sigterm(t)
+
+    _wait_for(training, "the trainer's training loop")
+    proc.send_signal(sig)
+    text, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 1 and "Traceback" not in text and "interrupted" in text, text
+    assert not _alive(trainer[0])
+    assert _global_step(out / "run" / "last.pt") >= 1, text
+    assert not (out / "run" / "run.lock").exists(), "the trainer's lock was left behind"
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    text = res.stdout + res.stderr
+    assert res.returncode == 0 and "stale lock" not in text and "resuming" in text, text
+    assert _zip_names(out / "submission_bev.zip") == ["um_road_000000.png", "umm_road_000000.png", "uu_road_000000.png"]
