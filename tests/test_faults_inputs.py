@@ -395,13 +395,15 @@ def test_road_with_a_mapping_that_maps_no_frame_refuses_temporal_adis(road_world
     m = _mapping_of_other_frames(road_world, tmp_path)
     out = tmp_path / "out" / "train.h5"
     args = ["road", "--road-root", road_world / "data_road", "--raw-root", road_world, "--mapping", m]
-    res = run(adi_prep, *args, "--split", "train", "--out", out)
+    res = run(adi_prep, *args, "--split", "train", "--out", out, "--adi", "temporal")
     clean_error(res, str(m), "maps none of the", "--adi standard")
     assert not out.parent.exists() or list(out.parent.iterdir()) == []
-    # the test split (which real KITTI cannot map) is written with single-scan ADIs, and says so
-    res = run(adi_prep, *args, "--split", "test", "--out", tmp_path / "test.h5")
-    assert res.exit_code == 0, res.output
-    assert "maps none of the" in res.output and "single-scan (standard) ADIs" in res.output, res.output
+    # without an explicit --adi temporal, and for the test split (which real KITTI cannot map), the cache is
+    # written with single-scan ADIs, and says so
+    for split, extra in (("train", []), ("test", ["--adi", "temporal"])):
+        res = run(adi_prep, *args, "--split", split, "--out", tmp_path / f"{split}.h5", *extra)
+        assert res.exit_code == 0, res.output
+        assert "maps none of the" in res.output and "single-scan (standard) ADIs" in res.output, res.output
 
 
 _TINY_PAPER = ["--backbone", "hrnet_w18_small_v2", "--epochs", "1", "--height", "64", "--width", "192"] + [

@@ -70,14 +70,18 @@ def road(
 
     Frames the mapping ties to a raw drive get 3-channel temporal ADIs (scans t-1, t-2 of that drive); the
     others get standard single-scan ADIs from data_road(_velodyne)/<split>/velodyne, as the paper did for the
-    test set.  Images of different sizes are stored top-left in arrays of the largest size (image_size holds
-    each frame's own).
+    test set. A mapping that maps no frame of the split is reported; with an explicit --adi temporal it is an
+    error for the train and val splits.  Images of different sizes are stored top-left in arrays of the largest
+    size (image_size holds each frame's own).
     """
     from adi_prep.cache.pipeline import run_road
 
     if (raw_root is None) != (mapping is None):
         raise click.UsageError("--raw-root and --mapping go together")
     check_output(out)
+    from click.core import ParameterSource
+
+    asked = click.get_current_context().get_parameter_source("adi_mode") == ParameterSource.COMMANDLINE
     config = make_config(adi_mode, pose_source, window, max_3d_dist, max_3d_dist_rel, adi_scale, timestamp_fallback)
     run_and_report(
         run_road,
@@ -94,4 +98,5 @@ def road(
         allow_missing_scans=allow_missing_scans,
         progress=progress_factory(f"{split} frames"),
         compression="" if compression == "none" else compression,
+        require_mapped=asked and adi_mode == "temporal" and mapping is not None,
     )

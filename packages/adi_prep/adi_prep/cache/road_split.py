@@ -227,9 +227,11 @@ def _road_params(config: PrepConfig, road_root, split: str, raw_root, mapping, s
     }
 
 
-def _check_mapped(mapping, mapping_d: dict, kitti_split: str, split: str, frames: list, config: PrepConfig) -> str:
-    """'' when the mapping ties frames of the split to raw drives; a note when it maps none of a test split (or no
-    mapping was given); PipelineError when temporal ADIs were asked for a train/val split and no frame is mapped."""
+def _check_mapped(
+    mapping, mapping_d: dict, kitti_split: str, split: str, frames: list, config: PrepConfig, require: bool
+) -> str:
+    """'' when the mapping ties frames of the split to raw drives; a note when it maps none (or no mapping was
+    given); PipelineError when temporal ADIs were required (``require``) for a train/val split and none is mapped."""
     if config.adi_mode != "temporal":
         return ""
     if mapping is None:
@@ -238,11 +240,11 @@ def _check_mapped(mapping, mapping_d: dict, kitti_split: str, split: str, frames
     if mapped:
         return ""
     what = f"the mapping maps none of the {len(frames)} frames of split {split!r} ({len(mapping_d)} mapping lines)"
-    if split == "test":  # the paper's own test set: single-scan ADIs where no raw drive is known
-        return f"{mapping}: {what}: all get single-scan (standard) ADIs"
+    if split == "test" or not require:  # the paper's own test set: single-scan ADIs where no raw drive is known
+        return f"warning: {mapping}: {what}: all get single-scan (standard) ADIs"
     raise PipelineError(
         Path(mapping),
-        f"{what}: temporal ADIs (--adi temporal, the default) need mapped frames; check --mapping / --raw-root, "
+        f"{what}: --adi temporal needs mapped frames; check --mapping / --raw-root, "
         "or pass --adi standard for single-scan ADIs",
     )
 
@@ -261,14 +263,18 @@ def run_road(
     allow_missing_scans: bool = False,
     progress=None,
     compression: str = "lzf",
+    require_mapped: bool = False,
 ) -> RunSummary:
-    """`adi-prep road`: one split of the road benchmark -> one cache."""
+    """`adi-prep road`: one split of the road benchmark -> one cache.
+
+    ``require_mapped``: temporal ADIs were asked for explicitly; a train/val split the mapping maps no frame of is
+    then an error (otherwise a warning in the summary)."""
     if split not in ROAD_SPLITS:
         raise ValueError(f"split must be one of {ROAD_SPLITS}, got {split!r}")
     if (raw_root is None) != (mapping is None):
         raise PipelineError(Path(str(mapping or raw_root)), "--raw-root and --mapping go together")
     dataset, mapping_d, frames, problems, shard_s = _road_frames(road_root, split, mapping, shard, skip_bad)
-    unmapped_note = _check_mapped(mapping, mapping_d, dataset.split, split, frames, config)
+    unmapped_note = _check_mapped(mapping, mapping_d, dataset.split, split, frames, config, require_mapped)
     H, W = _road_size(frames)
     drives = _MappedDrives(raw_root, config, problems)
     jobs = _road_jobs(frames, mapping_d, dataset, drives, allow_missing_scans, skip_bad)
