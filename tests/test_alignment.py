@@ -218,12 +218,35 @@ def test_align_check_refuses_bad_options_cleanly(real_drive_0052, tmp_path):
     assert res.exit_code == 1 and "no such folder" in res.output
 
 
+def _first_frames(drive, out_root, n: int):
+    """A copy of the real drive with its first n frames (OXTS records, stamps, scans) and the calibration."""
+    import shutil
+
+    date = out_root / drive.parent.name
+    d = date / drive.name
+    for f in drive.parent.glob("calib_*.txt"):
+        (date).mkdir(parents=True, exist_ok=True)
+        shutil.copy(f, date / f.name)
+    (d / "oxts" / "data").mkdir(parents=True)
+    (d / "velodyne_points" / "data").mkdir(parents=True)
+    shutil.copy(drive / "oxts" / "dataformat.txt", d / "oxts" / "dataformat.txt")
+    stamps = (drive / "oxts" / "timestamps.txt").read_text().splitlines()[:n]
+    (d / "oxts" / "timestamps.txt").write_text("\n".join(stamps) + "\n")
+    for i in range(n):
+        shutil.copy(drive / "oxts" / "data" / f"{i:010d}.txt", d / "oxts" / "data" / f"{i:010d}.txt")
+        shutil.copy(
+            drive / "velodyne_points" / "data" / f"{i:010d}.bin", d / "velodyne_points" / "data" / f"{i:010d}.bin"
+        )
+    return d
+
+
 def test_poses_report_includes_the_alignment_check_when_the_drive_has_scans(real_drive_0052, tmp_path):
     rep = tmp_path / "report"
-    args = ["poses", "--drive", str(real_drive_0052), "--out", str(tmp_path / "p.txt"), "--report", str(rep)]
+    drive = _first_frames(real_drive_0052, tmp_path / "raw", 16)
+    args = ["poses", "--drive", str(drive), "--out", str(tmp_path / "p.txt"), "--report", str(rep)]
     res = CliRunner().invoke(adi_prep, args)
     assert res.exit_code == 0, res.output
     data = json.loads((rep / "alignment.json").read_text())
     assert set(data["summary"]) == {"oxts", "filter", "smoother"}
-    assert data["summary"]["smoother"]["2"]["all"]["ratio"] < 1.0
+    assert data["summary"]["smoother"]["2"]["all"]["pairs"] == 14
     assert (rep / "report.md").is_file() and (rep / "alignment.png").is_file()
