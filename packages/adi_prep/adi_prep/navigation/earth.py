@@ -20,6 +20,24 @@ FLATTENING = 1.0 / 298.257223563
 MU = 3.986004418e14
 #: Earth rotation rate omega_ie (rad/s).
 OMEGA_IE = 7.292115e-5
+#: The filter's local navigation frame (NED) is singular at the poles (north undefined, tan L and 1/cos L in the
+#: transport rate and the error equations): drives whose records come within this distance of a pole are refused
+#: (ins_gnss.prepare_inputs). On the real drive 2011_09_26_drive_0001 moved next to the North Pole the smoother's
+#: scan-to-scan motion matches the original within 1 mm / 0.005 deg down to 18 m from the pole, 4 cm / 0.06 deg at
+#: 10 m, and breaks down within a few metres (tests/test_earth.py).
+POLE_MARGIN_M = 50.0
+
+
+def wrap_longitude(d: np.ndarray | float) -> np.ndarray:
+    """A difference of longitudes (rad) wrapped to [-pi, pi]: the same meridian on either side of +-180 deg."""
+    return np.remainder(np.asarray(d, dtype=float) + np.pi, 2.0 * np.pi) - np.pi
+
+
+def pole_distance(L: np.ndarray | float) -> np.ndarray:
+    """Distance (m, along the meridian, approximately R_N (pi/2 - |L|)) from geodetic latitude L (rad) to the
+    nearer pole (the polar radius of curvature R0 / sqrt(1 - e^2), Groves eqs. 2.105-2.106 at L = 90 deg)."""
+    colat = 0.5 * np.pi - np.abs(np.asarray(L, dtype=float))
+    return colat * R0 / np.sqrt(1.0 - ECC2)
 
 
 def radii_of_curvature(L: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:

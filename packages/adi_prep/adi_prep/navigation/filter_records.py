@@ -13,7 +13,7 @@ from adi_prep.navigation.epochs import Epochs, NavigationError, resolve_averagin
 from adi_prep.navigation.filter import StateLayout
 from adi_prep.navigation.frames import C_b_n_from_kitti_euler
 from adi_prep.navigation.noise import SamplingNoise
-from adi_prep.navigation.oxts_checks import attitude_gyro_residual, position_velocity_residual
+from adi_prep.navigation.oxts_checks import attitude_gyro_residual, frozen_runs, position_velocity_residual
 
 FILTER_STATES = ("auto", "15")
 ATTITUDE_AIDING = ("auto", "on", "off")
@@ -103,6 +103,16 @@ class NavConfig:
     # wander, its attitude jitter) rather than the INS drifting: used with a widened R, no re-convergence
     standstill_deweight: tuple[str, ...] = ("position", "attitude")
     zaru_sigma_rad_s: tuple[float, float, float] = (5.4e-4, 8.1e-4, 5.9e-4)
+    # frozen / stuck OXTS logger (oxts_checks.frozen_runs): at least frozen_min_records records whose position
+    # steps stay below frozen_step_m while every one reports a horizontal speed of at least frozen_speed_mps (the
+    # 106 real drives: standstill velocity bias 0.01-0.05 m/s) and the velocity integral exceeds both
+    # frozen_min_motion_m and 10 x the position change. Their position, velocity (and attitude, if it is frozen
+    # too) are not used as aiding; more than frozen_refuse_fraction of the records frozen: the drive is refused
+    frozen_step_m: float = 0.001
+    frozen_min_records: int = 3
+    frozen_speed_mps: float = 0.2
+    frozen_min_motion_m: float = 0.05
+    frozen_refuse_fraction: float = 0.5
     good_navstat: tuple[int, ...] = (4,)
     imu_average: Literal["auto", "end", "trapezoid", "spline"] = "auto"
     hole_factor: float = 3.0
@@ -169,6 +179,11 @@ class Measurements:
     pos_residual: np.ndarray
     att_residual: np.ndarray
     stationary: np.ndarray  # (N,) bool: the vehicle stands (NavConfig.zupt_*)
+    # (N,) bool: the record's position is frozen while its velocity says it moves (oxts_checks.frozen_runs), and
+    # its attitude is frozen too; the runs as (first record, last record, mean speed m/s)
+    frozen: np.ndarray | None = None
+    frozen_att: np.ndarray | None = None
+    frozen_runs: list[tuple[int, int, float]] = field(default_factory=list)
 
 
 @dataclass
@@ -278,6 +293,7 @@ def measurements_from_records(t: np.ndarray, rec: np.ndarray, w_b: np.ndarray, c
         att_res[order[1:]] = np.nan_to_num(attitude_gyro_residual(tt, C[order], w_b[order]), nan=1e6)
     per_axis = cfg.accuracy_per_axis
     stationary = standstill_records(np.asarray(t, dtype=float), rec, cfg) if cfg.zupt else np.zeros(n, dtype=bool)
+    frozen, frozen_att, runs = _frozen_records(np.asarray(t, dtype=float), rec, order, cfg)
     return Measurements(
         pos,
         vel,
@@ -288,7 +304,43 @@ def measurements_from_records(t: np.ndarray, rec: np.ndarray, w_b: np.ndarray, c
         pos_res,
         att_res,
         stationary,
+        frozen,
+        frozen_att,
+        runs,
     )
+
+
+def _frozen_records(
+    t: np.ndarray, rec: np.ndarray, order: np.ndarray, cfg: NavConfig
+) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int, float]]]:
+    """Frozen-position flags (N,), frozen-attitude flags (N,) and the runs (record indices) of oxts_checks.frozen_runs
+    over the records in time order."""
+    n = len(rec)
+    frozen = np.zeros(n, dtype=bool)
+    frozen_att = np.zeros(n, dtype=bool)
+    runs: list[tuple[int, int, float]] = []
+    if len(order) < 2:
+        return frozen, frozen_att, runs
+    sub = rec[order]
+    ok = np.all(np.isfinite(np.stack([sub[k] for k in ("lat", "lon", "alt", "vn", "ve", "vu")], -1)), -1)
+    if not ok.all():  # non-finite records are unusable anyway: look for frozen runs among the others
+        order, sub = order[ok], sub[ok]
+    found = frozen_runs(
+        t[order],
+        sub,
+        cfg.frozen_step_m,
+        cfg.frozen_min_records,
+        cfg.frozen_speed_mps,
+        min_motion_m=cfg.frozen_min_motion_m,
+    )
+    euler = np.stack([sub[k] for k in ("roll", "pitch", "yaw")], -1).astype(float)
+    for i, j, speed in found:
+        idx = order[i : j + 1]
+        frozen[idx] = True
+        if np.all(euler[i : j + 1] == euler[i]):
+            frozen_att[idx] = True
+        runs.append((int(order[i]), int(order[j]), speed))
+    return frozen, frozen_att, runs
 
 
 def standstill_records(t: np.ndarray, rec: np.ndarray, cfg: NavConfig) -> np.ndarray:
@@ -322,6 +374,7 @@ class FilterInputs:
     scale_pos: np.ndarray  # (N, 3) per record: factor on the OXTS position error model (adaptive passes)
     scale_att: np.ndarray  # (N, 3) per record: factor on the white OXTS attitude noise
     problems: list[str] = field(default_factory=list)
+    source: str = "OXTS"  # the OXTS folder (or name) that errors name
 
 
 def position_scale_scalar(L: float, h: float) -> np.ndarray:

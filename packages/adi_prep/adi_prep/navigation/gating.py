@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from adi_prep.navigation.earth import earth_rate_ned
+from adi_prep.navigation.earth import earth_rate_ned, wrap_longitude
 from adi_prep.navigation.filter import ATT, BG, POS, VEL
 from adi_prep.navigation.filter_records import (
     FilterInputs,
@@ -84,9 +84,14 @@ def measurement_groups(
         R_pos = np.full(3, cfg.pos_white_sigma**2) * inp.scale_pos[r]
     else:  # the whole OXTS position error is white
         R_pos = (sig**2 + cfg.pos_white_sigma**2) * inp.scale_pos[r]
-    z_pos = (meas.pos[r] - pos) * position_scale_scalar(float(pos[0]), float(pos[2]))
-    groups = [MeasurementGroup("position", z_pos, H_pos, R_pos)]
-    if inp.use_att and np.all(np.isfinite(meas.C_b_n[r])):
+    d_pos = meas.pos[r] - pos
+    d_pos[1] = wrap_longitude(d_pos[1])  # the same meridian on either side of +-180 deg
+    z_pos = d_pos * position_scale_scalar(float(pos[0]), float(pos[2]))
+    pos_frozen = meas.frozen is not None and bool(meas.frozen[r])
+    att_frozen = meas.frozen_att is not None and bool(meas.frozen_att[r])
+    # a frozen OXTS (its position stuck while its velocity says it moves) is no aiding: the INS coasts
+    groups = [] if pos_frozen else [MeasurementGroup("position", z_pos, H_pos, R_pos)]
+    if inp.use_att and not att_frozen and np.all(np.isfinite(meas.C_b_n[r])):
         D = att @ meas.C_b_n[r].T  # = I + [(dpsi_ins - dpsi_oxts) x]
         H_att = np.zeros((3, lay.n))
         H_att[:, ATT] = np.eye(3)
@@ -109,7 +114,7 @@ def measurement_groups(
             H_zr[:, BG] = np.eye(3)
             z_zr = w_b - b_gyro - att.T @ earth_rate_ned(float(pos[0]))
             groups.append(MeasurementGroup("zero-rate", z_zr, H_zr, np.asarray(cfg.zaru_sigma_rad_s) ** 2))
-    if cfg.use_velocity and np.all(np.isfinite(meas.vel[r])):
+    if cfg.use_velocity and not pos_frozen and np.all(np.isfinite(meas.vel[r])):
         H_vel = np.zeros((3, lay.n))
         H_vel[:, VEL] = -np.eye(3)
         infl = _inflation(dt_aid, cfg.vel_corr_time_s)

@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 from scipy.stats import chi2
 
-from adi_prep.navigation.earth import skew
+from adi_prep.navigation.earth import POLE_MARGIN_M, pole_distance, skew, wrap_longitude
 from adi_prep.navigation.epochs import (
     Epochs,
     NavigationError,
@@ -124,14 +124,36 @@ def _apply_correction(
     return p, v, Rm @ C
 
 
+def _report_frozen(meas, n: int, cfg: NavConfig, source: str, problems: list[str]) -> None:
+    """Report each frozen OXTS stretch (not used as aiding); refuse a drive frozen for most of its records."""
+    runs = meas.frozen_runs
+    if not runs:
+        return
+    n_frozen = int(meas.frozen.sum())
+    i, j, speed = max(runs, key=lambda r: r[1] - r[0])
+    what = f"OXTS records frozen from record {i} to {j} while its velocity says {speed:.2f} m/s"
+    if n_frozen > cfg.frozen_refuse_fraction * n:
+        raise NavigationError(
+            f"{source}: {what} ({n_frozen} of {n} records frozen): a stuck logger, its positions cannot aid "
+            "the filter and its IMU samples are repeats"
+        )
+    for i, j, speed in runs:
+        problems.append(
+            f"{source}: OXTS records frozen from record {i} to {j} while its velocity says {speed:.2f} m/s: "
+            "not used as aiding (the INS coasts through them)"
+        )
+
+
 def prepare_inputs(
     t: np.ndarray, rec: np.ndarray, cfg: NavConfig, source: str, scales: tuple[np.ndarray, np.ndarray] | None = None
 ) -> FilterInputs:
     """Epoch cleaning, IMU averaging, measurements and the measurement epochs (at least aid_interval apart)."""
     f_all, w_all, problems = imu_from_records(rec, source)
+    check_pole_distance(np.radians(np.asarray(rec["lat"], dtype=float)), source)
     ep = clean_epochs(t, f_all, w_all, cfg.hole_factor, source)
     problems += ep.problems
     meas = measurements_from_records(np.asarray(t, dtype=float), rec, w_all, cfg)
+    _report_frozen(meas, len(rec), cfg, source, problems)
     n_bad = int((~meas.usable).sum())
     if n_bad:
         problems.append(f"{source}: {n_bad} records with bad navstat/accuracy: not used as measurements (coasting)")
@@ -173,6 +195,7 @@ def prepare_inputs(
         scale_pos,
         scale_att,
         problems,
+        source,
     )
 
 
@@ -232,6 +255,30 @@ def segment_noise(
     return q_psd, extra
 
 
+def check_pole_distance(lat_rad: np.ndarray, source: str) -> None:
+    """Refuse positions within earth.POLE_MARGIN_M of a pole: the NED frame of the filter is singular there."""
+    d = pole_distance(lat_rad)
+    near = np.nonzero(~(d >= POLE_MARGIN_M) & np.isfinite(d))[0]
+    if near.size:
+        k = int(near[np.argmin(d[near])])
+        pole = "North" if lat_rad[k] > 0 else "South"
+        raise NavigationError(
+            f"{source}: record {k} lies {d[k]:.1f} m from the {pole} Pole ({near.size} records within "
+            f"{POLE_MARGIN_M:g} m): the filter's north-east-down navigation frame is singular at the poles, so "
+            "drives that close to one are refused (the OXTS solution itself, pose source oxts, has no such limit)"
+        )
+
+
+def _check_latitude(L: np.ndarray, t0: float, source: str) -> None:
+    """The INS latitude stays finite and off the poles (it follows records checked by check_pole_distance)."""
+    d = pole_distance(L)
+    if not np.all(d >= 0.5 * POLE_MARGIN_M):
+        raise NavigationError(
+            f"{source}: the INS solution reached latitude {math.degrees(float(np.max(np.abs(L)))):.6f} deg "
+            f"after t={t0:.2f} s (within {0.5 * POLE_MARGIN_M:g} m of a pole, or not finite): the filter diverged"
+        )
+
+
 def _propagate(inp: FilterInputs, cfg: NavConfig, st: PassState, a: int, b: int, out: dict) -> None:
     """Mechanize epochs a..b, build Phi and Q, propagate P (and x where it is not zero); fills the arrays in out."""
     ep, lay = inp.epochs, inp.layout
@@ -241,6 +288,7 @@ def _propagate(inp: FilterInputs, cfg: NavConfig, st: PassState, a: int, b: int,
     fa = inp.f_avg[a:b] - st.b_hat[:3]
     wa = inp.w_avg[a:b] - st.b_hat[3:]
     p_seg, v_seg, c_seg = mechanize(nav, tau, fa, wa)
+    _check_latitude(p_seg[:, 0], ep.t[a], inp.source)
     pos[a + 1 : b + 1], vel[a + 1 : b + 1], att[a + 1 : b + 1] = p_seg[1:], v_seg[1:], c_seg[1:]
     out["bias"][a + 1 : b + 1] = st.b_hat
     F = error_state_F_segment(
@@ -465,6 +513,7 @@ def _correct_all(run: FilterRun, dx: np.ndarray, P: np.ndarray) -> NavSolution:
     """Nominal solution corrected by per-epoch error estimates dx (M, nx) (vectorised _apply_correction)."""
     s = position_scale(run.pos[:, 0], run.pos[:, 2])
     pos = run.pos - dx[:, POS] / s
+    pos[:, 1] = wrap_longitude(pos[:, 1])  # the INS longitude runs on across +-180 deg
     vel = run.vel - dx[:, VEL]
     a = dx[:, ATT]
     ang = np.linalg.norm(a, axis=-1)

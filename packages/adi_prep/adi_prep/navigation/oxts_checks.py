@@ -11,17 +11,26 @@ from __future__ import annotations
 import numpy as np
 import pymap3d
 
+from adi_prep.navigation.frames import C_ecef_enu
 from adi_prep.navigation.so3 import exp_so3, log_so3
 
 
 def position_velocity_residual(t: np.ndarray, rec: np.ndarray) -> np.ndarray:
-    """(N-1, 3) m, north/east/up: OXTS position increment minus tau (v_k + v_k+1)/2 between consecutive records."""
+    """(N-1, 3) m, north/east/up: OXTS position increment minus tau (v_k + v_k+1)/2 between consecutive records.
+
+    Each step is taken in ECEF (the increment, and each record's velocity from its own local east-north-up frame)
+    and expressed in the local frame of the step's first record: valid across longitude +-180 deg and next to the
+    poles, where the local north turns quickly along a drive (one tangent plane for the whole drive would not be).
+    """
     lat, lon, alt = (np.asarray(rec[k], dtype=float) for k in ("lat", "lon", "alt"))
-    e, n, u = pymap3d.geodetic2enu(lat, lon, alt, lat[0], lon[0], alt[0])
-    p = np.stack([n, e, u], -1)
-    v = np.stack([rec["vn"], rec["ve"], rec["vu"]], -1).astype(float)
+    x = np.stack(pymap3d.geodetic2ecef(lat, lon, alt), -1).reshape(-1, 3)
+    C = C_ecef_enu(np.radians(lat), np.radians(lon)).reshape(-1, 3, 3)  # ENU -> ECEF per record
+    v_enu = np.stack([rec["ve"], rec["vn"], rec["vu"]], -1).astype(float).reshape(-1, 3)
+    v = np.einsum("nij,nj->ni", C, v_enu)
     tau = np.diff(np.asarray(t, dtype=float))
-    return np.diff(p, axis=0) - 0.5 * (v[1:] + v[:-1]) * tau[:, None]
+    r_ecef = np.diff(x, axis=0) - 0.5 * (v[1:] + v[:-1]) * tau[:, None]
+    r_enu = np.einsum("nji,nj->ni", C[:-1], r_ecef)
+    return np.stack([r_enu[:, 1], r_enu[:, 0], r_enu[:, 2]], -1)
 
 
 def attitude_gyro_residual(t: np.ndarray, C_b_n: np.ndarray, w_b: np.ndarray) -> np.ndarray:
@@ -48,4 +57,47 @@ def unexplained_motion(residual: np.ndarray, t: np.ndarray, window_s: float) -> 
         ok = j >= start
         d = np.linalg.norm(c[np.arange(len(t)) + 1] - c[np.maximum(j, 0) + 1], axis=-1)
         out = np.where(ok, np.maximum(out, d), out)
+    return out
+
+
+def frozen_runs(
+    t: np.ndarray,
+    rec: np.ndarray,
+    step_tol_m: float = 0.001,
+    min_records: int = 3,
+    min_speed_mps: float = 0.2,
+    motion_ratio: float = 10.0,
+    min_motion_m: float = 0.05,
+) -> list[tuple[int, int, float]]:
+    """Stretches (i, j, mean horizontal speed m/s) of records i..j whose OXTS position does not move while its
+    own velocity says it does: a frozen, repeated or stuck logger.
+
+    Physics, over the stretch: every record reports a horizontal speed of at least min_speed_mps (well above the
+    OXTS velocity's standstill bias of 0.01-0.05 m/s, so a real standstill never qualifies), every position step
+    is below step_tol_m, at least min_records records, and the integral of the OXTS velocity over it (ECEF, as in
+    position_velocity_residual) exceeds both min_motion_m and motion_ratio times the position change. t (N,) s
+    increasing, rec (N,) OXTS records in time order.
+    """
+    lat, lon, alt = (np.asarray(rec[k], dtype=float) for k in ("lat", "lon", "alt"))
+    n = len(lat)
+    if n < max(2, min_records):
+        return []
+    x = np.stack(pymap3d.geodetic2ecef(lat, lon, alt), -1).reshape(-1, 3)
+    C = C_ecef_enu(np.radians(lat), np.radians(lon)).reshape(-1, 3, 3)
+    v = np.einsum("nij,nj->ni", C, np.stack([rec["ve"], rec["vn"], rec["vu"]], -1).astype(float).reshape(-1, 3))
+    speed = np.hypot(np.asarray(rec["vn"], dtype=float), np.asarray(rec["ve"], dtype=float))
+    still_pos = np.linalg.norm(np.diff(x, axis=0), axis=-1) <= step_tol_m  # (N-1,) step k -> k+1
+    fast = np.isfinite(speed) & (speed >= min_speed_mps)
+    ok = still_pos & fast[1:] & fast[:-1]
+    vint = np.vstack([np.zeros((1, 3)), np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(t)[:, None], axis=0)])
+    out = []
+    edges = np.diff(np.concatenate([[0], ok.astype(np.int8), [0]]))
+    for s, e in zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0], strict=True):
+        i, j = int(s), int(e)  # steps s .. e-1: records s .. e
+        if j - i + 1 < min_records:
+            continue
+        said = float(np.linalg.norm(vint[j] - vint[i]))
+        moved = float(np.linalg.norm(x[j] - x[i]))
+        if said > max(min_motion_m, motion_ratio * moved):
+            out.append((i, j, float(np.mean(speed[i : j + 1]))))
     return out
