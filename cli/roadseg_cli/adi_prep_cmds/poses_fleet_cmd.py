@@ -67,12 +67,14 @@ def _run_modes(root: Path, out: Path, drives: list[Path], filter_states: str, fi
         click.echo(
             f"[{mode}] "
             + ", ".join(
-                f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in summary.items() if k != "failed"
+                f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
+                for k, v in summary.items()
+                if k not in ("failed", "failed_reasons")
             )
         )
         for r in rows:
             if r.error:
-                click.echo(f"warning: {r.drive}: {r.error}", err=True)
+                click.echo(f"warning: [{mode}] {r.drive} failed (listed in the report): {r.error}", err=True)
     if fit:
         import numpy as np
         from adi_prep.navigation.noise import SamplingResiduals, fit_noise_model, sampling_residuals
@@ -80,8 +82,13 @@ def _run_modes(root: Path, out: Path, drives: list[Path], filter_states: str, fi
 
         parts = []
         for d in drives:
-            s = load_oxts(d / "oxts")
-            parts.append(sampling_residuals(s.t_seconds(), s.records))
+            try:
+                s = load_oxts(d / "oxts")
+                parts.append(sampling_residuals(s.t_seconds(), s.records))
+            except Exception as exc:  # noqa: BLE001 - the fit goes on without the drive, as the report does
+                click.echo(f"warning: {d.name} left out of the noise fit: {exc}", err=True)
+        if not parts:
+            raise click.ClickException(f"{root}: no drive could be read for the noise fit")
         pooled = SamplingResiduals(
             *(np.concatenate([getattr(p, f) for p in parts]) for f in SamplingResiduals.__dataclass_fields__)
         )

@@ -93,6 +93,12 @@ def drive_row(drive: Path, cfg: NavConfig) -> DriveRow:
 def summarise(rows: list[DriveRow]) -> dict:
     """Fleet summary: the issue's acceptance figures over the drives that ran."""
     ok = [r for r in rows if not r.error]
+    failed = {
+        "failed": [r.drive for r in rows if r.error],
+        "failed_reasons": {r.drive: r.error for r in rows if r.error},
+    }
+    if not ok:  # no figures to report, but the report (which drives failed and why) is still written
+        return {"drives": len(rows), "ran": 0, **failed}
     nis = np.array([r.mean_nis_per_dim for r in ok])
     att = np.array([r.max_att_departure_deg for r in ok])
     hor = np.array([r.max_horizontal_over_accuracy for r in ok])
@@ -100,7 +106,7 @@ def summarise(rows: list[DriveRow]) -> dict:
     return {
         "drives": len(rows),
         "ran": len(ok),
-        "failed": [r.drive for r in rows if r.error],
+        **failed,
         "nis_median": float(np.median(nis)),
         "nis_in_0.3_3_fraction": float(np.mean((nis >= 0.3) & (nis <= 3))),
         "att_departure_p90_deg": float(np.percentile(att, 90)),
@@ -187,14 +193,16 @@ def write_fleet_report(out: Path, rows: list[DriveRow], title: str) -> dict:
 
 
 def run_fleet(drives: list[Path], cfg: NavConfig, progress: Callable[[Path], None] | None = None) -> list[DriveRow]:
-    """drive_row over every drive; a drive that fails gets a row with its error (the fleet goes on)."""
+    """drive_row over every drive; a drive that fails, whatever the exception, gets a row with its error (the fleet
+    goes on: a bug met on one drive is reported there with its type, not a lost report)."""
     rows = []
     for d in drives:
         if progress is not None:
             progress(d)
         try:
             rows.append(drive_row(d, cfg))
-        except (ValueError, OSError) as exc:
+        except Exception as exc:  # noqa: BLE001 - one bad drive must not lose the fleet's report
             nan = float("nan")
-            rows.append(DriveRow(d.name, 0, 0, nan, nan, 0, 0, nan, nan, nan, nan, error=str(exc)))
+            reason = str(exc) if isinstance(exc, (ValueError, OSError)) else f"{type(exc).__name__}: {exc}"
+            rows.append(DriveRow(d.name, 0, 0, nan, nan, 0, 0, nan, nan, nan, nan, error=reason))
     return rows
