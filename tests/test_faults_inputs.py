@@ -266,7 +266,12 @@ NAV_FAULTS = {
         0.6,
         0.05,
     ),
-    "position frozen for 2 s": (lambda d: _freeze_position(d, range(40, 60), 39), "20 position", 0.05, 0.01),
+    "position frozen for 2 s": (
+        lambda d: _freeze_position(d, range(40, 60), 39),
+        "OXTS records frozen from record 39 to 59 while its velocity says",
+        0.05,
+        0.01,
+    ),
     "a 29 deg yaw spike in one record": (lambda d: _add_yaw(d, 50, 0.5), "1 attitude", 0.05, 0.05),
 }
 
@@ -367,3 +372,186 @@ def test_a_png_declaring_a_huge_image_stops_match_road_naming_the_file(road_worl
     res = run(adi_prep, "match-road", "--road-root", road, "--raw-root", road_world, "--out", out, "--workers", "1")
     clean_error(res, str(image), "PNG header", "over the limit")
     assert written_outside(tmp_path, out.parent, before) == []
+
+
+# ---- OXTS anywhere on Earth, and a frozen logger (the real drive moved; records rewritten in the KITTI format) --
+# Across longitude 180 deg the drive is the real one shifted in longitude, an exact symmetry of the ellipsoid: the
+# scan-to-scan motion must be the original's within 1 mm and 0.001 deg. Within earth.POLE_MARGIN_M (50 m) of a
+# pole the filter's NED frame is singular: refused with an error naming the OXTS folder. A frozen logger (every
+# record the same, its velocity 13 m/s): refused, naming the records and the speed.
+
+
+def _rewrite_oxts(d: Path, fn) -> None:
+    from adi_prep.readers.oxts import load_oxts, write_oxts_dir
+
+    s = load_oxts(d / "oxts")
+    write_oxts_dir(d / "oxts", fn(s.records), s.timestamps_ns)
+
+
+def _across_antimeridian(rec):
+    from fault_support import shift_longitude
+
+    return shift_longitude(rec, 180.0 - float(np.mean(rec["lon"])))
+
+
+def _at_the_pole(rec):
+    out = rec.copy()
+    out["lat"][len(rec) // 2 :] = 90.0  # a record exactly at the North Pole (ZeroDivisionError in filter._slow_F)
+    return out
+
+
+def _through_the_pole(rec):
+    from fault_support import move_drive
+
+    return move_drive(rec, 89.9997, 10.0, 239.0)  # northwards, 1.4 m past the North Pole
+
+
+def _frozen(rec):
+    out = rec.copy()
+    out[:] = rec[0]
+    return out
+
+
+REFUSED_EARTH = {
+    "a record exactly at the North Pole": (_at_the_pole, "North Pole"),
+    "a drive 1.4 m past the North Pole": (_through_the_pole, "North Pole"),
+    "a frozen OXTS logger": (_frozen, "OXTS records frozen from record 0 to 107 while its velocity says 13.17 m/s"),
+}
+
+
+@pytest.fixture(scope="module")
+def clean_real_filter_poses(raw_sample_drive, tmp_path_factory):
+    from adi_prep.readers.poses import read_poses_txt
+
+    out = tmp_path_factory.mktemp("clean_filter") / "p.txt"
+    res = run(adi_prep, "poses", "--drive", raw_sample_drive, "--out", out, "--source", "filter")
+    assert res.exit_code == 0, res.output
+    return read_poses_txt(out)
+
+
+@pytest.mark.parametrize("source", ["smoother", "filter"])
+def test_a_drive_across_the_antimeridian_moves_as_the_original(
+    raw_sample_drive, clean_real_poses, clean_real_filter_poses, tmp_path, source
+):
+    from adi_prep.navigation.poses import relative_pose_errors
+    from adi_prep.readers.poses import read_poses_txt
+
+    d = copy_drive(raw_sample_drive, tmp_path / "raw")
+    _rewrite_oxts(d, _across_antimeridian)
+    out = tmp_path / "out" / "p.txt"
+    out.parent.mkdir()
+    before = snapshot(tmp_path)
+    res = run(adi_prep, "poses", "--drive", d, "--out", out, "--source", source)
+    assert res.exit_code == 0, res.output
+    no_traceback(res)
+    assert written_outside(tmp_path, out.parent, before) == []
+    T = read_poses_txt(out)
+    C = clean_real_poses if source == "smoother" else clean_real_filter_poses
+    for lag in (1, 2):
+        te, re = relative_pose_errors(T, C, lag)
+        assert te.max() < 1e-3 and re.max() < 1e-3, (lag, te.max(), re.max())
+
+
+@pytest.mark.parametrize("source", ["smoother", "filter"])
+@pytest.mark.parametrize("fault", list(REFUSED_EARTH))
+def test_a_drive_at_a_pole_or_frozen_stops_poses_naming_the_oxts(raw_sample_drive, tmp_path, fault, source):
+    fn, said = REFUSED_EARTH[fault]
+    d = copy_drive(raw_sample_drive, tmp_path / "raw")
+    _rewrite_oxts(d, fn)
+    out = tmp_path / "out" / "p.txt"
+    out.parent.mkdir()
+    before = snapshot(tmp_path)
+    res = run(adi_prep, "poses", "--drive", d, "--out", out, "--source", source)
+    clean_error(res, str(d / "oxts"), said)
+    assert written_outside(tmp_path, out.parent, before) == [] and not out.exists()
+
+
+def _fake_at_the_pole(rec):
+    out = rec.copy()
+    out["lat"] = 90.0
+    return out
+
+
+def _fake_frozen(rec):
+    out = rec.copy()
+    out[:] = rec[0]
+    out["vn"], out["ve"] = 3.0, -4.0  # the logger stuck while it reports 5 m/s
+    return out
+
+
+FAKE_EARTH = {
+    "OXTS at the North Pole": (_fake_at_the_pole, "North Pole"),
+    "a frozen OXTS logger": (_fake_frozen, "OXTS records frozen from record 0 to 2 while its velocity says 5.00 m/s"),
+}
+
+
+@pytest.mark.parametrize("fault", list(FAKE_EARTH))
+def test_a_drive_at_a_pole_or_frozen_stops_kitti_naming_the_oxts(drive, tmp_path, fault):
+    fn, said = FAKE_EARTH[fault]
+    d = copy_drive(drive, tmp_path / "raw")
+    _rewrite_oxts(d, fn)
+    out = tmp_path / "out" / "c.h5"
+    out.parent.mkdir()
+    before = snapshot(tmp_path)
+    res = run(adi_prep, "kitti", "--drive", d, "--out", out)
+    clean_error(res, str(d / "oxts"), said)
+    assert written_outside(tmp_path, out.parent, before) == [] and not out.exists()
+
+
+@pytest.mark.parametrize("fault", list(FAKE_EARTH))
+def test_a_drive_at_a_pole_or_frozen_stops_predict_drive_naming_the_oxts(drive, tmp_path, fault):
+    from roadseg_cli.benchmarks.streaming import untrained_checkpoint
+    from roadseg_cli.roadseg_main import main as roadseg
+
+    fn, said = FAKE_EARTH[fault]
+    d = copy_drive(drive, tmp_path / "raw")
+    _rewrite_oxts(d, fn)
+    ck = untrained_checkpoint(tmp_path / "m.pt", "hrnet_w18_small_v2", 64, 192)
+    out = tmp_path / "out" / "pred"
+    out.parent.mkdir()
+    before = snapshot(tmp_path)
+    res = run(
+        roadseg,
+        "predict",
+        "--ckpt",
+        ck,
+        "--drive",
+        d,
+        "--out",
+        out,
+        "--prep-workers",
+        "1",
+        "--device",
+        "cpu",
+        "--pose-source",
+        "smoother",
+        "--allow-preprocessing-mismatch",
+    )
+    clean_error(res, str(d / "oxts"), said)
+    assert written_outside(tmp_path, out.parent, before) == []
+    assert not list(out.rglob("*.png"))
+
+
+def test_poses_fleet_lists_bad_drives_as_failed_and_reports_the_rest(raw_sample_drive, tmp_path):
+    import json
+
+    root = tmp_path / "fleet"
+    good = copy_drive(raw_sample_drive, root)
+    bad = {}
+    for k, (fn, said) in enumerate(REFUSED_EARTH.values()):
+        d = Path(shutil.copytree(good, good.parent / good.name.replace("0001", f"900{k}")))
+        _rewrite_oxts(d, fn)
+        bad[d.name] = said
+    out = tmp_path / "out" / "rep"
+    out.parent.mkdir()
+    before = snapshot(tmp_path)
+    res = run(adi_prep, "poses-fleet", root, "--out", out, "--filter-states", "auto")
+    assert res.exit_code == 0, res.output
+    no_traceback(res)
+    assert written_outside(tmp_path, out.parent, before) == []
+    rep = json.loads((out / "augmented" / "fleet.json").read_text())
+    assert rep["summary"]["ran"] == 1 and sorted(rep["summary"]["failed"]) == sorted(bad)
+    for name, said in bad.items():
+        assert said in rep["summary"]["failed_reasons"][name]
+        assert f"{name} failed" in res.output and said in res.output
+    assert (out / "augmented" / "fleet.md").exists() and (out / "augmented" / "fleet.png").exists()
