@@ -396,7 +396,7 @@ def _across_antimeridian(rec):
 
 def _at_the_pole(rec):
     out = rec.copy()
-    out["lat"][len(rec) // 2 :] = 90.0  # a record exactly at the North Pole (ZeroDivisionError in filter._slow_F)
+    out["lat"] = 90.0  # every record exactly at the North Pole (a ZeroDivisionError in filter._slow_F before)
     return out
 
 
@@ -413,7 +413,7 @@ def _frozen(rec):
 
 
 REFUSED_EARTH = {
-    "a record exactly at the North Pole": (_at_the_pole, "North Pole"),
+    "OXTS exactly at the North Pole": (_at_the_pole, "North Pole"),
     "a drive 1.4 m past the North Pole": (_through_the_pole, "North Pole"),
     "a frozen OXTS logger": (_frozen, "OXTS records frozen from record 0 to 107 while its velocity says 13.17 m/s"),
 }
