@@ -125,3 +125,9 @@ def test_no_real_drive_is_frozen(shared_dir, tmp_path):
             flagged.append((d.name, m.frozen_runs))
     assert flagged == []
     assert standstill > 5000  # the real standstills (5.8k records in zero-velocity updates) are there, unflagged
+
+
+def test_frozen_just_above_the_standstill_speed_is_flagged_once_the_velocity_integral_tells():
+    (run,) = frozen_runs(*_records(30, 0.1, 0.0))  # 0.29 m said, nothing moved
+    assert run[:2] == (0, 29) and run[2] == pytest.approx(0.1)
+    assert frozen_runs(*_records(5, 0.1, 0.0)) == []  # 4 cm said: within min_motion_m, not decidable

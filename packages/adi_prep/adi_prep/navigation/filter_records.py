@@ -104,13 +104,16 @@ class NavConfig:
     standstill_deweight: tuple[str, ...] = ("position", "attitude")
     zaru_sigma_rad_s: tuple[float, float, float] = (5.4e-4, 8.1e-4, 5.9e-4)
     # frozen / stuck OXTS logger (oxts_checks.frozen_runs): at least frozen_min_records records whose position
-    # steps stay below frozen_step_m while every one reports a horizontal speed of at least frozen_speed_mps (the
-    # 106 real drives: standstill velocity bias 0.01-0.05 m/s) and the velocity integral exceeds both
-    # frozen_min_motion_m and 10 x the position change. Their position, velocity (and attitude, if it is frozen
-    # too) are not used as aiding; more than frozen_refuse_fraction of the records frozen: the drive is refused
+    # steps stay below frozen_step_m while every one reports a horizontal speed of at least frozen_speed_mps (that
+    # of the zero-velocity update: below it the vehicle stands, above it a position that does not move is frozen)
+    # and the velocity integral exceeds both frozen_min_motion_m and 10 x the position change. Their position,
+    # velocity (and attitude, if it is frozen too) are not used as aiding; more than frozen_refuse_fraction of the
+    # records frozen: the drive is refused. The 106 real drives have no frozen stretch even with 2 mm, 2 records,
+    # 1 cm and 3 x (tests/test_earth.py checks the defaults); their smallest position step while moving at >= 0.2
+    # m/s is 3.3 mm
     frozen_step_m: float = 0.001
     frozen_min_records: int = 3
-    frozen_speed_mps: float = 0.2
+    frozen_speed_mps: float = 0.07
     frozen_min_motion_m: float = 0.05
     frozen_refuse_fraction: float = 0.5
     good_navstat: tuple[int, ...] = (4,)

@@ -65,15 +65,15 @@ def frozen_runs(
     rec: np.ndarray,
     step_tol_m: float = 0.001,
     min_records: int = 3,
-    min_speed_mps: float = 0.2,
+    min_speed_mps: float = 0.07,
     motion_ratio: float = 10.0,
     min_motion_m: float = 0.05,
 ) -> list[tuple[int, int, float]]:
     """Stretches (i, j, mean horizontal speed m/s) of records i..j whose OXTS position does not move while its
     own velocity says it does: a frozen, repeated or stuck logger.
 
-    Physics, over the stretch: every record reports a horizontal speed of at least min_speed_mps (well above the
-    OXTS velocity's standstill bias of 0.01-0.05 m/s, so a real standstill never qualifies), every position step
+    Physics, over the stretch: every record reports a horizontal speed of at least min_speed_mps (the threshold of
+    the zero-velocity update, above the OXTS velocity's standstill bias of 0.01-0.05 m/s), every position step
     is below step_tol_m, at least min_records records, and the integral of the OXTS velocity over it (ECEF, as in
     position_velocity_residual) exceeds both min_motion_m and motion_ratio times the position change. t (N,) s
     increasing, rec (N,) OXTS records in time order.
