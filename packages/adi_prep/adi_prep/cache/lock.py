@@ -3,7 +3,8 @@
 ``<out>.lock`` holds the owner's pid, host and start time (JSON) and is held with ``fcntl.flock`` for the run.
 The kernel releases a flock when its holder dies, so a lock file whose flock can be taken is stale: it is taken
 over and said so. A second live run gets ``OutputLocked`` naming the owner. Worker processes of a run are asked
-to die with their parent (``die_with_parent``, Linux prctl PR_SET_PDEATHSIG), so an orphan never keeps a file.
+to die with their parent (``die_with_parent``, Linux prctl PR_SET_PDEATHSIG; defined in readers.worker_process
+for every stage's pools), so an orphan never keeps a file.
 """
 
 from __future__ import annotations
@@ -13,6 +14,10 @@ import os
 import socket
 import time
 from pathlib import Path
+
+from adi_prep.readers.worker_process import die_with_parent
+
+__all__ = ["OutputLock", "OutputLocked", "die_with_parent", "lock_path"]
 
 
 class OutputLocked(RuntimeError):
@@ -93,27 +98,3 @@ def _describe(info: dict) -> str:
     if not info:
         return "owner unknown"
     return f"pid {info.get('pid', '?')} on {info.get('host', '?')}, started {info.get('started', '?')}"
-
-
-def die_with_parent() -> None:
-    """In a worker process: receive SIGTERM when the parent dies (Linux), and leave Ctrl-C to the parent.
-
-    A terminal's Ctrl-C reaches the whole process group; the parent stops the pool (and its own death takes the
-    workers down), so a worker ignores SIGINT rather than print a KeyboardInterrupt traceback of its own.
-    """
-    import signal
-    import sys
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if not sys.platform.startswith("linux"):
-        return
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        PR_SET_PDEATHSIG = 1
-        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-        if os.getppid() == 1:  # the parent died before the call
-            os._exit(1)
-    except (OSError, AttributeError):
-        pass

@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import multiprocessing
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import AbstractContextManager, nullcontext
 from typing import Any
 
 import cv2
 
+from adi_prep.readers.worker_process import die_with_parent
+
 
 def _init_worker() -> None:
+    die_with_parent()  # an orphan exits quietly (no BrokenPipe traceback) and Ctrl-C is the parent's
     cv2.setNumThreads(1)  # one process per core: no thread pools inside
 
 
@@ -25,6 +28,22 @@ def worker_pool(workers: int) -> AbstractContextManager[Any]:
 Workers = Any  # an int (1: in this process; more: a pool for this call) or a pool from worker_pool()
 
 
+def parallel_imap(
+    fn: Callable[[Any], Any], items: Sequence[Any], workers: Workers = 1, chunksize: int = 8
+) -> Iterator[Any]:
+    """fn(x) for x in items, yielded in order as they arrive, in this process or over a worker pool
+    (``workers``); an exception in a worker is raised here."""
+    if isinstance(workers, int):
+        if workers <= 1 or len(items) < 2:
+            for x in items:
+                yield fn(x)
+            return
+        with worker_pool(min(workers, len(items))) as pool:
+            yield from parallel_imap(fn, items, pool, chunksize)
+        return
+    yield from workers.imap(fn, items, chunksize=max(1, min(chunksize, len(items) // 8 or 1)))
+
+
 def parallel_map(
     fn: Callable[[Any], Any],
     items: Sequence[Any],
@@ -35,17 +54,8 @@ def parallel_map(
     """[fn(x) for x in items] in order, in this process or over a worker pool (``workers``); ``update(1)`` per
     item; an exception in a worker is raised here."""
     update = update or (lambda n: None)
-    if isinstance(workers, int):
-        if workers <= 1 or len(items) < 2:
-            out = []
-            for x in items:
-                out.append(fn(x))
-                update(1)
-            return out
-        with worker_pool(min(workers, len(items))) as pool:
-            return parallel_map(fn, items, pool, update, chunksize)
     out = []
-    for r in workers.imap(fn, items, chunksize=max(1, min(chunksize, len(items) // 8 or 1))):
+    for r in parallel_imap(fn, items, workers, chunksize):
         out.append(r)
         update(1)
     return out
