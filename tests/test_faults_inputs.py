@@ -5,6 +5,7 @@ rejected, taken as steps or coasted through without moving the poses. `make faul
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
@@ -367,3 +368,116 @@ def test_a_png_declaring_a_huge_image_stops_match_road_naming_the_file(road_worl
     res = run(adi_prep, "match-road", "--road-root", road, "--raw-root", road_world, "--out", out, "--workers", "1")
     clean_error(res, str(image), "PNG header", "over the limit")
     assert written_outside(tmp_path, out.parent, before) == []
+
+
+# ---- match-road: the index's claims are checked, one run per output, an interrupted index is kept ---------------
+
+
+def _match_world(road_world: Path, tmp_path: Path) -> tuple[Path, Path, Path]:
+    """(data_road copy, raw root copy, mapping path under tmp/out) that a case may damage."""
+    road = Path(shutil.copytree(road_world / "data_road", tmp_path / "data_road"))
+    raw = tmp_path / "raw"
+    shutil.copytree(road_world / "2011_09_26", raw / "2011_09_26", symlinks=False)
+    out = tmp_path / "out" / "mapping.txt"
+    out.parent.mkdir()
+    return road, raw, out
+
+
+def _match(road: Path, raw: Path, out: Path, *extra):
+    return run(adi_prep, "match-road", "--road-root", road, "--raw-root", raw, "--out", out, "--workers", "1", *extra)
+
+
+def _frame_line(mapping: Path, frame: str) -> str:
+    return next(line for line in mapping.read_text().splitlines() if line.startswith(f"# {frame}:"))
+
+
+def _source_scan(raw: Path, mapping: Path, frame: str) -> Path:
+    """The raw scan file the mapping gives for ``frame`` ('training um_000000')."""
+    entry = next(line.split() for line in mapping.read_text().splitlines() if line.startswith(frame + " "))
+    return raw / entry[2] / "velodyne_points" / "data" / f"{int(entry[3]):010d}.bin"
+
+
+def _shift_scan_in_place(scan: Path) -> None:
+    """Other points (x + 0.5 m), the same byte size, and the file's mtime put back."""
+    st = scan.stat()
+    pts = np.fromfile(scan, "<f4").reshape(-1, 4)
+    pts[:, 0] += 0.5
+    scan.write_bytes(pts.tobytes())
+    os.utime(scan, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert scan.stat().st_size == st.st_size and scan.stat().st_mtime_ns == st.st_mtime_ns
+
+
+FRAME = "training um_000000"
+
+
+def test_match_road_checks_the_bytes_of_a_scan_its_index_calls_identical(road_world, tmp_path):
+    road, raw, out = _match_world(road_world, tmp_path)
+    res = _match(road, raw, out)
+    assert res.exit_code == 0 and "velodyne bytes identical" in _frame_line(out, FRAME), res.output
+    _shift_scan_in_place(_source_scan(raw, out, FRAME))
+    before = snapshot(tmp_path)
+    res = _match(road, raw, out)  # the index still holds the old hash under the same path, size and mtime
+    no_traceback(res)
+    assert res.exit_code == 0, res.output
+    line = _frame_line(out, FRAME)
+    assert "velodyne bytes identical" not in line and ": matched" not in line, line
+    assert "scan and image disagree" in line and "changed since it was indexed" in line, line
+    assert written_outside(tmp_path, out.parent, before) == []
+    res = _match(road, raw, out)  # the stale hash was dropped from the index: the next run hashes the file again
+    assert res.exit_code == 0 and "scan and image disagree" in _frame_line(out, FRAME), res.output
+
+
+def test_match_road_a_pixel_identical_frame_whose_scan_differs_is_not_called_missing(road_world, tmp_path):
+    road, raw, out = _match_world(road_world, tmp_path)
+    assert _match(road, raw, out).exit_code == 0
+    scan = _source_scan(raw, out, FRAME)
+    out.unlink()
+    (out.parent / "mapping.txt.index.npz").unlink()  # a fresh index
+    _shift_scan_in_place(scan)
+    before = snapshot(tmp_path)
+    res = _match(road, raw, out)
+    no_traceback(res)
+    assert res.exit_code == 0, res.output
+    line = _frame_line(out, FRAME)
+    assert "probably not on disk" not in line and "scan and image disagree" in line, line
+    assert "image pixels identical" in line and "velodyne scan differs" in line, line
+    assert written_outside(tmp_path, out.parent, before) == []
+
+
+@pytest.mark.parametrize("which", ["mapping", "index cache"])
+def test_a_second_match_road_on_the_same_outputs_is_refused_naming_the_owner(road_world, tmp_path, which):
+    from adi_prep.cache.lock import OutputLock
+
+    road, raw, out = _match_world(road_world, tmp_path)
+    held = out if which == "mapping" else out.with_name(out.name + ".index.npz")
+    before = snapshot(tmp_path)
+    with OutputLock(held):
+        res = _match(road, raw, out)
+    clean_error(res, "another run is writing it", f"pid {os.getpid()}", str(held))
+    assert not out.exists() and not (out.parent / "mapping.txt.index.npz").exists()
+    assert written_outside(tmp_path, out.parent, before) == []
+
+
+def test_an_interrupted_match_road_keeps_its_index_and_the_rerun_goes_on(road_world, tmp_path, monkeypatch):
+    from adi_prep.readers.road_match import raw_index
+
+    road, raw, out = _match_world(road_world, tmp_path)
+    real = raw_index._fingerprint_or_error
+    calls = []
+
+    def interrupted(path: str):
+        calls.append(path)
+        if len(calls) == 6:
+            raise KeyboardInterrupt  # Ctrl-C while indexing the sixth raw image
+        return real(path)
+
+    before = snapshot(tmp_path)
+    monkeypatch.setattr(raw_index, "_fingerprint_or_error", interrupted)
+    res = _match(road, raw, out)
+    monkeypatch.undo()
+    clean_error(res, "interrupted", "rerun the same command")
+    assert not out.exists() and (out.parent / "mapping.txt.index.npz").exists()
+    assert written_outside(tmp_path, out.parent, before) == []
+    res = _match(road, raw, out)
+    assert res.exit_code == 0, res.output
+    assert "15 raw images (5 from" in res.output, res.output  # the five indexed before Ctrl-C are not redone

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import click
 
+from roadseg_cli.options import check_output, output_locks
+
 
 class _NoBar:
     def update(self, n: int) -> None:
@@ -59,8 +61,9 @@ def _progress(label: str, total: int):
     "--index-cache",
     type=click.Path(dir_okay=False, path_type=Path),
     default=None,
-    help="Index cache (.npz, keyed by file path, size and mtime) [default: OUT.index.npz]; a second run "
-    "reads only the raw files that changed.",
+    help="Index cache (.npz, keyed by file path, size and mtime; a scan hash it claims identical to a road "
+    "scan's is checked against the bytes) [default: OUT.index.npz]; a second run reads only the raw files "
+    "that changed, and an interrupted one goes on from the last save (every 30 s while indexing).",
 )
 @click.option(
     "--min-score",
@@ -95,21 +98,28 @@ def match_road(
     if not out.parent.is_dir():
         raise click.ClickException(f"{out.parent}: output folder does not exist")
     cache = index_cache if index_cache is not None else out.with_name(out.name + ".index.npz")
+    check_output(out, "file")
+    check_output(cache, "file", "--index-cache")
     cfg = MatchConfig(min_score=min_score)
-    try:
-        report = match_road(
-            road_root, raw_root, velodyne_root, cfg=cfg, workers=workers, cache_path=cache, progress=_progress
-        )
-        header = [
-            f"adi-prep match-road --road-root {road_root} --raw-root {raw_root}"
-            + (f" --velodyne-root {velodyne_root}" if velodyne_root else "")
-            + f" --min-score {min_score:g}"
-        ]
-        write_match_file(out, report, header)
-    except (KittiFormatError, OSError) as exc:
-        raise click.ClickException(str(exc)) from None
-    except ValueError as exc:
-        raise click.ClickException(str(exc)) from None
+    # both outputs locked: a second run on the mapping or on its index is refused naming this one
+    with output_locks(*dict.fromkeys([out.absolute(), cache.absolute()])):
+        try:
+            report = match_road(
+                road_root, raw_root, velodyne_root, cfg=cfg, workers=workers, cache_path=cache, progress=_progress
+            )
+            header = [
+                f"adi-prep match-road --road-root {road_root} --raw-root {raw_root}"
+                + (f" --velodyne-root {velodyne_root}" if velodyne_root else "")
+                + f" --min-score {min_score:g}"
+            ]
+            write_match_file(out, report, header)
+        except (KittiFormatError, OSError, ValueError) as exc:
+            raise click.ClickException(str(exc)) from None
+        except KeyboardInterrupt:
+            raise click.ClickException(
+                "interrupted; the raw files indexed so far are kept in the index cache "
+                f"{cache}: rerun the same command to go on"
+            ) from None
     for line in report.problems[:20]:
         click.echo(f"warning: {line}", err=True)
     if len(report.problems) > 20:

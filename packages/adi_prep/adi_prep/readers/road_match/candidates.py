@@ -18,7 +18,7 @@ from adi_prep.readers.road_match.config import (
     SCAN_UNKNOWN,
     MatchConfig,
 )
-from adi_prep.readers.road_match.fingerprints import compare_scans, luma, ncc
+from adi_prep.readers.road_match.fingerprints import compare_scans, file_digest, luma, ncc
 from adi_prep.readers.road_match.raw_index import RawDate, RawIndex
 from adi_prep.readers.road_match.road_side import RoadProbe, candidate_dates
 from adi_prep.readers.velodyne import read_velodyne_bin
@@ -49,6 +49,7 @@ class VerifyTask:
     cfg: MatchConfig
     reason: str = ""  # why there are no candidates
     note: str = ""  # added to the evidence (e.g. no calibration file)
+    scan_hash: str = ""  # the road scan's digest: an index hash claimed equal is checked against the bytes
 
 
 @dataclass(frozen=True)
@@ -155,7 +156,15 @@ def _frame_task(
         )
     )
     return VerifyTask(
-        p.split, p.name, p.image_path, p.scan_path, tuple(cands), cfg, reason, why if p.P2 is None else ""
+        p.split,
+        p.name,
+        p.image_path,
+        p.scan_path,
+        tuple(cands),
+        cfg,
+        reason,
+        why if p.P2 is None else "",
+        p.scan_hash if p.scan_path else "",
     )
 
 
@@ -170,15 +179,30 @@ def select_candidates(
     return [_frame_task(p, fits[i], index, row_of, top.get(i, []), cfg) for i, p in enumerate(probes)]
 
 
-def _scan_evidence(task: VerifyTask, c: Any, road_scan: np.ndarray | None, road_tree: Any) -> tuple[str, str]:
-    """(scan verdict, detail) of one candidate against the road frame's scan."""
+def _bytes_still_identical(task: VerifyTask, c: RawCandidate) -> bool:
+    """Whether the raw scan's bytes hash now to the road scan's digest (the index's hash may be of an older
+    file: it is keyed by path, size and mtime, and a file can change with both restored)."""
+    if c.scan_path is None or not task.scan_hash:
+        return False
+    try:
+        return file_digest(c.scan_path) == task.scan_hash
+    except OSError:
+        return False
+
+
+def _scan_evidence(task: VerifyTask, c: Any, road_scan: Any, road_tree: Any) -> tuple[str, str]:
+    """(scan verdict, detail) of one candidate against the road frame's scan (``road_scan()`` reads it once)."""
+    stale = ""
     if c.scan_identical:
-        return SCAN_IDENTICAL, "velodyne bytes identical"
-    if c.check_scan and road_scan is not None and c.scan_path is not None:
+        if _bytes_still_identical(task, c):
+            return SCAN_IDENTICAL, "velodyne bytes identical"
+        stale = "; the index's hash of this scan was stale: the file changed since it was indexed"
+    if (c.check_scan or stale) and task.scan_path and c.scan_path is not None:
         try:
-            return compare_scans(road_scan, read_velodyne_bin(c.scan_path), task.cfg, road_tree)
+            scan, detail = compare_scans(road_scan(), read_velodyne_bin(c.scan_path), task.cfg, road_tree)
         except KittiFormatError as exc:
-            return SCAN_UNKNOWN, f"raw scan unreadable: {exc}"
+            return SCAN_UNKNOWN, f"raw scan unreadable: {exc}{stale}"
+        return scan, detail + stale
     return SCAN_UNKNOWN, (
         "no road scan" if not task.scan_path else "no raw scan" if c.scan_path is None else "not compared"
     )
@@ -206,17 +230,20 @@ def verify(task: VerifyTask) -> tuple[Candidate, ...]:
         return ()
     road_img = read_image(task.image_path)
     road_luma = luma(road_img)
-    road_scan = (
-        read_velodyne_bin(task.scan_path) if task.scan_path and any(c.check_scan for c in task.candidates) else None
-    )
+    scans: list[np.ndarray] = []
     trees: list[Any] = []
+
+    def road_scan() -> np.ndarray:  # read once per road frame, only if some candidate compares points
+        if not scans:
+            assert task.scan_path  # only asked for when the road frame has a scan
+            scans.append(read_velodyne_bin(task.scan_path))
+        return scans[0]
 
     def road_tree() -> Any:  # built once per road frame, only if some candidate needs it
         if not trees:
             from scipy.spatial import cKDTree
 
-            assert road_scan is not None  # only asked for when a candidate checks the scan
-            trees.append(cKDTree(road_scan[:, :3]))
+            trees.append(cKDTree(road_scan()[:, :3]))
         return trees[0]
 
     out = []

@@ -1,15 +1,17 @@
 """The raw side of the matcher: date folders, frame file listings and the fingerprint/scan-hash index.
 
 The index can be cached in an ``.npz`` file keyed by file path, byte size and modification time
-(``readers.road_match``)."""
+(``readers.road_match``); a scan hash it claims equal to a road scan's is checked against the file's bytes before
+the match says so (``candidates.verify``), and the partial index is saved while indexing (SAVE_EVERY_S)."""
 
 from __future__ import annotations
 
 import os
 import re
+import time
 import zipfile
 from collections import defaultdict
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,7 +28,7 @@ from adi_prep.readers.road_match.config import (
     null_progress,
 )
 from adi_prep.readers.road_match.fingerprints import file_digest, fingerprint_image
-from adi_prep.readers.road_match.parallel import Workers, parallel_map
+from adi_prep.readers.road_match.parallel import Workers, parallel_imap
 
 _FRAME_FILE_RE = re.compile(r"^(\d{10})\.(png|bin)$")
 
@@ -225,6 +227,58 @@ class IndexStats:
     problems: tuple[str, ...]
 
 
+#: seconds between saves of the partial index while indexing (an interrupted run then resumes from the last
+#: one); at least ten times what the last save took, so that saving never dominates
+SAVE_EVERY_S = 30.0
+
+
+class _Saver:
+    """Calls ``save()`` when ``every_s`` (and ten times the last save's duration) passed since the last call."""
+
+    def __init__(self, save: Callable[[], None] | None, every_s: float | None) -> None:
+        self.save, self.every_s = save, SAVE_EVERY_S if every_s is None else every_s
+        self.last, self.cost, self.dirty = time.monotonic(), 0.0, False
+
+    def added(self) -> None:
+        """One entry was added: save if it is time."""
+        self.dirty = True
+        if self.save is not None and time.monotonic() - self.last >= max(self.every_s, 10 * self.cost):
+            self.now()
+
+    def now(self) -> None:
+        """Save what is new (nothing when nothing was added since the last save)."""
+        if self.save is None or not self.dirty:
+            return
+        t0 = time.monotonic()
+        self.save()
+        self.last, self.cost, self.dirty = time.monotonic(), time.monotonic() - t0, False
+
+
+def _fill(
+    saver: _Saver,
+    label: str,
+    todo: Sequence[FileEntry],
+    fn: Callable[[str], Any],
+    store: Callable[[FileEntry, Any], None],
+    workers: Workers,
+    progress: ProgressFactory,
+) -> None:
+    """Compute ``fn(path)`` of every entry over the workers, ``store`` each result as it arrives, saving the
+    partial index periodically and when interrupted (then re-raising)."""
+    try:
+        with progress(label, len(todo)) as bar:
+            for e, r in zip(todo, parallel_imap(fn, [e.path for e in todo], workers), strict=True):
+                store(e, r)
+                saver.added()
+                bar.update(1)
+    except BaseException:  # Ctrl-C, SIGTERM turned into an exception, a worker's error: keep what was computed
+        try:
+            saver.now()
+        except OSError:  # a full disk: the error that stopped the run is the one to report
+            pass
+        raise
+
+
 def build_raw_index(
     images: Sequence[FileEntry],
     scans: Sequence[FileEntry],
@@ -232,20 +286,25 @@ def build_raw_index(
     cache: IndexCache,
     workers: Workers = 1,
     progress: ProgressFactory = null_progress,
+    save: Callable[[], None] | None = None,
+    save_every_s: float | None = None,
 ) -> tuple[RawIndex, IndexStats]:
     """Fingerprint the raw images and hash the raw scans of a road scan's byte size, reusing ``cache`` (updated
-    in place with what was computed)."""
+    in place with what was computed; ``save()``, when given, writes it every ``save_every_s`` seconds
+    (default SAVE_EVERY_S) and on an interruption, so that a rerun resumes)."""
     problems: list[str] = []
     _drop_stale(cache.images, images)
     _drop_stale(cache.scans, scans)
+    saver = _Saver(save, save_every_s)
     todo = [e for e in images if _key(e) not in cache.images]
-    with progress("indexing raw images", len(todo)) as bar:
-        results = parallel_map(_fingerprint_or_error, [e.path for e in todo], workers, bar.update)
-    for e, r in zip(todo, results, strict=True):
+
+    def store_image(e: FileEntry, r: Any) -> None:
         if isinstance(r, str):
             problems.append(f"{r} (frame left out of the index)")
         else:  # rounded as the cache file stores it, so that a cached run ranks exactly like this one
             cache.images[_key(e)] = (r[0], r[1], r[2].astype(np.float16).astype(np.float32))
+
+    _fill(saver, "indexing raw images", todo, _fingerprint_or_error, store_image, workers, progress)
     rows = [e for e in images if _key(e) in cache.images]
     n_thumb = THUMB_SHAPE[0] * THUMB_SHAPE[1]
     thumbs = (
@@ -256,13 +315,14 @@ def build_raw_index(
     sizes = set(int(s) for s in road_scan_sizes)
     want = [e for e in scans if e.size in sizes]
     todo_s = [e for e in want if _key(e) not in cache.scans]
-    with progress("hashing raw scans", len(todo_s)) as bar:
-        digests = parallel_map(_digest_or_error, [e.path for e in todo_s], workers, bar.update)
-    for e, d in zip(todo_s, digests, strict=True):
+
+    def store_scan(e: FileEntry, d: str) -> None:
         if d.startswith("!"):
             problems.append(d[1:])
         else:
             cache.scans[_key(e)] = d
+
+    _fill(saver, "hashing raw scans", todo_s, _digest_or_error, store_scan, workers, progress)
     scan_hashes: dict[tuple[str, int], str] = {}
     by_size: dict[int, list[tuple[str, int]]] = defaultdict(list)
     for e in want:

@@ -11,10 +11,11 @@ from pathlib import Path
 
 from adi_prep.readers.errors import KittiMissingError
 from adi_prep.readers.road import RoadFrame, write_road_mapping
-from adi_prep.readers.road_match.candidates import select_candidates, verify
+from adi_prep.readers.road_match.candidates import Candidate, VerifyTask, select_candidates, verify
 from adi_prep.readers.road_match.config import (
     AMBIGUOUS,
     MATCHED,
+    SCAN_IDENTICAL,
     UNMATCHED,
     VERDICTS,
     MatchConfig,
@@ -116,8 +117,9 @@ def _match_road(
     timings["list_s"] = time.perf_counter() - t1
     cache, note = load_index_cache(cache_path) if cache_path is not None else (IndexCache(), None)
     t2 = time.perf_counter()
+    save = None if cache_path is None else (lambda: save_index_cache(cache_path, cache))
     index, stats = build_raw_index(
-        images, scans, {p.scan_size for p in probes if p.scan_path}, cache, workers, progress
+        images, scans, {p.scan_size for p in probes if p.scan_path}, cache, workers, progress, save
     )
     timings["index_s"] = time.perf_counter() - t2
     if cache_path is not None and (
@@ -133,9 +135,27 @@ def _match_road(
     with progress("verifying candidates", len(tasks)) as bar:
         verified = parallel_map(verify, tasks, workers, bar.update, chunksize=2)
     matches = [decide(t.split, t.name, v, cfg, t.reason, t.note) for t, v in zip(tasks, verified, strict=True)]
+    stale = _stale_scans(tasks, verified)
+    if stale:  # index hashes the bytes no longer have: dropped, so that the next run hashes those files again
+        for key in [k for k in cache.scans if k[0] in stale]:
+            del cache.scans[key]
+        if cache_path is not None:
+            save_index_cache(cache_path, cache)
+        problems += [f"{p}: changed since it was indexed (same size and mtime); hashed again" for p in sorted(stale)]
     timings["match_s"] = time.perf_counter() - t3
     timings["total_s"] = time.perf_counter() - t0
     return MatchReport(matches, stats, problems, None if cache_path is None else Path(cache_path), note, timings)
+
+
+def _stale_scans(tasks: Sequence[VerifyTask], verified: Sequence[Sequence[Candidate]]) -> set[str]:
+    """Raw scan paths whose index hash equalled a road scan's but whose bytes, hashed again, did not."""
+    out = set()
+    for t, cands in zip(tasks, verified, strict=True):
+        level = {(c.drive, c.frame): c.scan for c in cands}
+        for c in t.candidates:
+            if c.scan_identical and c.scan_path is not None and level.get((c.drive, c.frame)) != SCAN_IDENTICAL:
+                out.add(c.scan_path)
+    return out
 
 
 def write_match_file(path: str | Path, report: MatchReport, header: Sequence[str] = ()) -> None:

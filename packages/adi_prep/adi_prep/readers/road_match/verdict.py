@@ -110,6 +110,18 @@ def _decide(split: str, name: str, candidates: Sequence[Candidate], cfg: MatchCo
         if not with_img:
             return unmatched("no raw candidate with an image or an agreeing scan")
         b = max(with_img, key=lambda c: c.ncc)
+        if b.pixels_identical and b.scan == SCAN_DIFFERS:  # the same image file: its drive is on disk
+            return FrameMatch(
+                split,
+                name,
+                AMBIGUOUS,
+                None,
+                None,
+                None,
+                f"scan and image disagree: {b.label} has image pixels identical but its velodyne scan differs "
+                f"({b.scan_detail}); one of the two scans was changed",
+                tuple(candidates),
+            )
         why = [f"NCC {b.ncc:.4f}" + (f" < min score {cfg.min_score:g}" if b.ncc < cfg.min_score else "")]
         if b.scan == SCAN_DIFFERS:
             why.append(f"its velodyne scan differs ({b.scan_detail})")
