@@ -554,3 +554,75 @@ def test_the_pipelines_caches_pass_the_validation(drive, tmp_path):
     with h5py.File(cache, "r") as f:
         layout = validate_cache(f)
     assert layout.frames == 3 and layout.height > 0
+
+
+# ---- hints name options of the command; refusals come before work and before any output folder ---------------
+
+
+def _gap(d: Path) -> None:
+    (d / "image_02" / "data" / "0000000001.png").unlink()
+
+
+def _swap_scan_stamps(d: Path) -> None:
+    p = d / "velodyne_points" / "timestamps.txt"
+    lines = p.read_text().splitlines()
+    lines[1], lines[2] = lines[2], lines[1]
+    p.write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.parametrize("case", ["kitti: numbering gap", "predict: numbering gap", "predict: scan stamps swapped"])
+def test_hints_name_only_options_the_command_has(drive, tmp_path, lidar_checkpoint, case):
+    from roadseg_cli.roadseg_main import main as roadseg
+
+    d = copy_drive(drive, tmp_path / "raw")
+    (_swap_scan_stamps if "swapped" in case else _gap)(d)
+    out = tmp_path / "out"
+    before = snapshot(tmp_path)
+    if case.startswith("kitti"):
+        res = run(adi_prep, "kitti", "--drive", d, "--out", out / "c.h5", "--pose-source", "oxts")
+        clean_error(res, "gap in the frame numbering")
+        assert "--timestamp-fallback" not in res.output, res.output  # the fallback cannot mend a missing image
+        res = run(adi_prep, "kitti", "--drive", d, "--out", out / "c.h5", "--timestamp-fallback", "oxts")
+        clean_error(res, "gap in the frame numbering")  # at once, not 'image not found' after some frames
+        assert not (out / "c.h5.partial").exists()
+    else:
+        res = run(roadseg, "predict", "--ckpt", lidar_checkpoint, "--drive", d, "--out", out, "--device", "cpu")
+        clean_error(res, "the stamp goes back" if "swapped" in case else "gap in the frame numbering")
+        assert "--timestamp-fallback" not in res.output, res.output  # not an option of predict
+    assert written_outside(tmp_path, out, before) == []
+
+
+def test_bev_on_a_raw_drive_is_refused_before_pose_estimation(drive, tmp_path, lidar_checkpoint):
+    from roadseg_cli.roadseg_main import main as roadseg
+
+    d = copy_drive(drive, tmp_path / "raw")
+    shutil.rmtree(d / "oxts")  # pose estimation would stop on it: the --bev refusal must come first
+    out = tmp_path / "pred"
+    before = snapshot(tmp_path)
+    res = run(roadseg, "predict", "--ckpt", lidar_checkpoint, "--drive", d, "--out", out, "--bev", "--device", "cpu")
+    clean_error(res, "--bev needs road frames")
+    assert "oxts" not in res.output.lower(), res.output
+    assert not out.exists() and written_outside(tmp_path, out, before) == []
+
+
+@pytest.mark.parametrize("refusal", ["unreadable cache", "damaged drive", "bev on a drive"])
+def test_a_refused_predict_leaves_no_output_folders(drive, tmp_path, lidar_checkpoint, refusal):
+    from roadseg_cli.roadseg_main import main as roadseg
+
+    d = copy_drive(drive, tmp_path / "raw")
+    out = tmp_path / "pred"
+    args = ["predict", "--ckpt", lidar_checkpoint, "--out", out, "--device", "cpu"]
+    if refusal == "unreadable cache":
+        bad = tmp_path / "bad.h5"
+        bad.write_bytes(b"not an HDF5 file at all")
+        args += ["--data", bad]
+    elif refusal == "damaged drive":
+        _gap(d)
+        args += ["--drive", d]
+    else:
+        args += ["--drive", d, "--bev"]
+    before = snapshot(tmp_path)
+    res = run(roadseg, *args)
+    clean_error(res)
+    assert not out.exists(), sorted(str(p.relative_to(out)) for p in out.rglob("*"))
+    assert written_outside(tmp_path, out, before) == []

@@ -111,6 +111,10 @@ def drive_jobs(loaded, drive_path: Path, prep, bev: bool) -> tuple[list, float]:
         raise click.ClickException(f"--drive needs adi_prep's per-frame pipeline ({exc})") from exc
     from adi_prep.cache.writer import CacheError
 
+    from roadseg_cli.options import without_option_hint
+
+    if bev:  # before any work: the drive's poses can take minutes
+        raise click.ClickException(f"{drive_path}: raw drives have no Tr_cam_to_road: --bev needs road frames")
     try:
         drive = RawDrive(drive_path)
         t0 = time.perf_counter()
@@ -127,9 +131,8 @@ def drive_jobs(loaded, drive_path: Path, prep, bev: bool) -> tuple[list, float]:
         size = png_size(drive.image_path(int(drive.frame_ids[0])))  # every image must have the first one's size
         jobs = drive_frame_jobs(drive, range(len(drive)), poses, prep, labels=False, times=times, image_size=size)
     except (KittiFormatError, CacheError, ValueError, FileNotFoundError) as exc:
-        raise click.ClickException(f"{drive_path}: {exc}") from exc
-    if bev:
-        raise click.ClickException(f"{drive_path}: raw drives have no Tr_cam_to_road: --bev needs road frames")
+        # predict takes the training caches' scan-time policy: it has no --timestamp-fallback to suggest
+        raise click.ClickException(f"{drive_path}: {without_option_hint(exc)}") from exc
     if not temporal:
         for j in jobs:
             j.standard = True

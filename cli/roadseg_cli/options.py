@@ -106,6 +106,13 @@ def output_locks(*outs) -> Iterator[None]:
             lock.release()
 
 
+def without_option_hint(exc: BaseException) -> str:
+    """An error's message without the hint of an option this command lacks (readers.scan_times'
+    TimestampFallbackError names `--timestamp-fallback`, an option of kitti, road and poses only)."""
+    without = getattr(exc, "without_hint", None)
+    return str(without()) if callable(without) else str(exc)
+
+
 def write_atomic(path, write: Callable) -> None:
     """``write(tmp)`` into a temporary file beside ``path``, then rename it over ``path`` (never a half file)."""
     import os

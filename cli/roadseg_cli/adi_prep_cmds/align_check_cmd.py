@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from roadseg_cli.options import check_output, output_locks
+from roadseg_cli.options import check_output, output_locks, without_option_hint
 
 
 def _parse_poses(values: tuple[str, ...]) -> list[tuple[str, Path]]:
@@ -124,7 +124,7 @@ def align_check(
                 drive_dir, files, sources or (() if files else ("smoother",)), frames_spec, lag_list, deskew
             )
         except (KittiFormatError, NavigationError, FileNotFoundError) as exc:
-            raise click.ClickException(str(exc)) from None
+            raise click.ClickException(without_option_hint(exc)) from None
         from adi_prep.geometry.alignment_report import markdown, write_report
 
         paths = write_report(rep, out_dir, title)

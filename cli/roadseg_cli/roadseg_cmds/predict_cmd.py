@@ -24,6 +24,31 @@ def _progress_bar(total: int, label: str):
     return click.progressbar(length=total, label=label, file=sys.stderr)
 
 
+def _checked_inputs(loaded, caches, pose_source, adi_mode, allow: bool):
+    """Before any output exists: the caches' preprocessing contracts (--data: None) or the drive's PrepConfig."""
+    from roadseg_model.data.cache_dataset import DataError
+    from roadseg_model.predict import PredictError, check_cache_contract
+
+    from roadseg_cli.drive_stream import drive_prep_config
+
+    try:
+        if caches:
+            for p in caches:
+                check_cache_contract(loaded, p, allow, lambda m: click.echo(m, err=True))
+            return None
+        return drive_prep_config(loaded, pose_source, adi_mode, allow)
+    except (DataError, PredictError) as exc:
+        raise click.ClickException(str(exc)) from exc
+
+
+def _remove_if_empty(out: Path) -> None:
+    """Remove the output folder this run created when nothing was written into it (a refused run)."""
+    try:
+        out.rmdir()
+    except OSError:  # not empty (frames were written), or already gone
+        pass
+
+
 @click.command("predict")
 @click.option("--ckpt", required=True, type=click.Path(dir_okay=False), help="Checkpoint (best.pt / last.pt).")
 @click.option("--data", "caches", multiple=True, type=click.Path(dir_okay=False), help="Cache(s) to predict on.")
@@ -109,7 +134,6 @@ def predict(
     from roadseg_model.predict import (
         PredictError,
         PredictionWriter,
-        check_cache_contract,
         engine_forward,
         predict_caches,
         stream_summary,
@@ -117,11 +141,13 @@ def predict(
     )
     from roadseg_model.training.checkpoint import CheckpointError
 
-    from roadseg_cli.drive_stream import drive_prep_config, predict_drive
+    from roadseg_cli.drive_stream import predict_drive
 
     check_output(out, "dir")
     if bool(caches) == bool(drive):
         raise click.ClickException("give either --data CACHE (one or more) or --drive DIR")
+    if drive and bev:  # refused before the model, the drive's poses or any output
+        raise click.ClickException(f"{drive}: raw drives have no Tr_cam_to_road: --bev needs road frames (--data)")
     device = device or ("cuda" if torch.cuda.is_available() and engine == "eager" else "cpu")
     try:
         loaded = load_model(ckpt, device)
@@ -133,16 +159,16 @@ def predict(
         raise click.ClickException(str(exc)) from exc
     if note:
         click.echo(f"engine {engine}: {note}", err=True)
-    writer = PredictionWriter(Path(out), bev)
-    lock = run_lock(Path(out) / "predict")
+    prep = _checked_inputs(loaded, caches, pose_source, adi_mode, allow_preprocessing_mismatch)
+    out_path = Path(out)
+    existed = out_path.exists()
+    writer = PredictionWriter(out_path, bev)
+    lock = run_lock(out_path / "predict")
     try:
         if caches:
-            for p in caches:
-                check_cache_contract(loaded, p, allow_preprocessing_mismatch, lambda m: click.echo(m, err=True))
             times = predict_caches(loaded, list(caches), writer, batch_size, bev, _progress_bar, forward)
             extra, what = "", "preprocessing (cache read + resize)"
         else:
-            prep = drive_prep_config(loaded, pose_source, adi_mode, allow_preprocessing_mismatch)
             times, pose_s = predict_drive(loaded, Path(drive), writer, prep, bev, prep_workers, _progress_bar, forward)
             click.echo(stream_summary(times, prep_workers))
             extra, what = f"; pose estimation for the drive {pose_s:.2f} s", "preprocessing (read, project, ADI)"
@@ -150,6 +176,8 @@ def predict(
         raise click.ClickException(str(exc)) from exc
     finally:
         lock.release()
+        if not existed:
+            _remove_if_empty(out_path)
     click.echo(f"{writer.count} frames written to {out}")
     if times.prep_s:
         click.echo(timing_summary(times, what, device, extra))

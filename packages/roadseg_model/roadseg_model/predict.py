@@ -99,11 +99,17 @@ class PredictionWriter:
 
     def __init__(self, out: Path, bev: bool) -> None:
         self.out, self.bev = out, bev
-        out.mkdir(parents=True, exist_ok=True)
-        for sub in ("overlay", "depth") + (("bev",) if bev else ()):
-            (out / sub).mkdir(exist_ok=True)
         self.luts: dict = {}
         self.count = 0
+        self._made: set[Path] = set()
+
+    def _path(self, *parts: str) -> Path:
+        """OUT/<parts>, its folder created on the first write into it (a run refused before writing leaves none)."""
+        path = _under(self.out, *parts)
+        if path.parent not in self._made:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._made.add(path.parent)
+        return path
 
     def write(self, name: str, pred: dict, rgb: np.ndarray | None, calib: dict | None) -> None:
         """The frame's road PNG, overlay (with an image), BEV (with calib) and depth PNG, as the model predicts."""
@@ -111,10 +117,10 @@ class PredictionWriter:
 
         stem = name[:-4]
         if "road" in pred:
-            write_png(_under(self.out, name), pred["road"])
+            write_png(self._path(name), pred["road"])
             if rgb is not None:
                 picture = cv2.cvtColor(overlay(rgb, pred["road_prob"]), cv2.COLOR_RGB2BGR)
-                write_png(_under(self.out, "overlay", name), picture)
+                write_png(self._path("overlay", name), picture)
             if self.bev:
                 if calib is None:
                     raise PredictError(f"{name}: bird's-eye view needs the frame's calibration")
@@ -122,17 +128,16 @@ class PredictionWriter:
                 key = (hom.tobytes(), pred["road"].shape)
                 if key not in self.luts:
                     self.luts[key] = bev_lookup(hom, pred["road"].shape)
-                write_png(_under(self.out, "bev", name), self.luts[key].apply(pred["road"], 0))
+                write_png(self._path("bev", name), self.luts[key].apply(pred["road"], 0))
         if "depth" in pred:
-            write_png(_under(self.out, "depth", f"{stem}.png"), depth_png(pred["depth"]))
+            write_png(self._path("depth", f"{stem}.png"), depth_png(pred["depth"]))
         self.count += 1
 
     def write_panel(self, name: str, picture: np.ndarray) -> None:
         """OUT/panels/<name>: an RGB picture (converted to the BGR order of the PNG writer)."""
         import cv2
 
-        (self.out / "panels").mkdir(exist_ok=True)
-        write_png(_under(self.out, "panels", name), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
+        write_png(self._path("panels", name), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
 
 
 def check_bev_calib(calib: dict, where: str) -> None:

@@ -12,12 +12,34 @@ under ``fallback='oxts'`` it is recorded instead.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from adi_prep.readers.errors import KittiFormatError, KittiMissingError
 
 TIMESTAMP_FALLBACKS = ("none", "oxts")
+
+
+class TimestampFallbackError(KittiFormatError):
+    """A bad timestamps file that ``fallback='oxts'`` would go past: ``str()`` ends with ``hint`` (the option
+    of `adi-prep kitti`, `road` and `poses`); a command without that option reports ``without_hint()``."""
+
+    def __init__(self, path: str | Path, problem: str, hint: str = "") -> None:
+        super().__init__(path, problem)
+        self.hint = hint
+        if hint:
+            self.args = (f"{self.path}: {problem}; {hint}",)
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+    def __reduce__(self):  # pickled by worker processes with the three-argument constructor
+        return (type(self), (self.path, self.problem, self.hint))
+
+    def without_hint(self) -> KittiFormatError:
+        """The same error without the option hint."""
+        return KittiFormatError(self.path, self.problem)
 
 
 @dataclass
@@ -94,6 +116,7 @@ def camera_time_problems(drive, fallback: str = "none") -> list[str]:
     path = drive.timestamps_path(sensor)
     if not path.exists() or not drive.has_data(sensor):
         return []
+    drive.sensor_frame_ids(sensor)  # a gap in the image numbering is no timestamp problem: no fallback helps
     try:
         ns = drive.timestamps(sensor)
         bad = first_non_increasing(ns)
@@ -104,8 +127,8 @@ def camera_time_problems(drive, fallback: str = "none") -> list[str]:
             )
     except KittiFormatError as exc:
         if fallback != "oxts":
-            raise KittiFormatError(
-                exc.path, f"{exc.problem}; the drive looks damaged (pass --timestamp-fallback oxts to go on)"
+            raise TimestampFallbackError(
+                exc.path, f"{exc.problem}; the drive looks damaged", "pass --timestamp-fallback oxts to go on"
             ) from None
         return [f"{exc.path}: {exc.problem} (image stamps are not used; went on under --timestamp-fallback oxts)"]
     return []
@@ -133,12 +156,12 @@ def _velodyne_or_oxts(drive, fallback: str) -> ScanTimes:
         if bad is not None:
             how = "repeats" if ns[bad] == ns[bad - 1] else "goes back"
             raise KittiFormatError(
-                path,
-                f"line {bad + 1}: the stamp {how} (line {bad}: a repeated, swapped or "
-                "edited line; pass --timestamp-fallback oxts to use the OXTS stamps)",
+                path, f"line {bad + 1}: the stamp {how} (line {bad}: a repeated, swapped or edited line)"
             )
     except KittiFormatError as exc:
         if fallback != "oxts":
-            raise
+            raise TimestampFallbackError(
+                exc.path, exc.problem, "pass --timestamp-fallback oxts to use the OXTS stamps"
+            ) from None
         return _oxts_stamps(drive, n_scans, f"{exc.path}: {exc.problem}")
     return ScanTimes(ns, "velodyne")
