@@ -187,6 +187,108 @@ def test_ctrl_c_during_predict_drive_leaves_complete_pngs_only(long_drive, tmp_p
     assert all(cv2.imread(str(p), cv2.IMREAD_UNCHANGED) is not None for p in pngs)
 
 
+# ---- adi-prep match-road killed: its workers exit quietly, the rerun goes on from the saved index --------------
+
+# imported by the parent and (by name, through pickling) by the spawned workers: every raw image takes 0.4 s and
+# leaves a mark, so that the kill lands while indexing; the parent saves its partial index after every image
+_SLOW_INDEX = """
+import os, time
+from pathlib import Path
+from adi_prep.readers.road_match import raw_index
+_real = raw_index._fingerprint_or_error
+MARKS = Path(__file__).parent / "marks"
+def slow_fingerprint(path):
+    MARKS.mkdir(exist_ok=True)
+    (MARKS / f"{os.getpid()}_{Path(path).parent.parent.parent.name}_{Path(path).name}").touch()
+    time.sleep(0.4)
+    return _real(path)
+def install():
+    raw_index._fingerprint_or_error = slow_fingerprint
+    raw_index.SAVE_EVERY_S = 0.0
+"""
+
+
+@pytest.fixture(scope="module")
+def match_world(tmp_path_factory):
+    from adi_prep.synth.road_set import RoadSetConfig, synth_road_set
+
+    root = tmp_path_factory.mktemp("match_world")
+    synth_road_set(root, RoadSetConfig(train_frames=1, test_frames=1, stride=2, seed=3, size="small"))
+    return root
+
+
+def _match_road_cmd(world: Path, out: Path, helper_dir: Path | None, *extra: str) -> list[str]:
+    args = ["match-road", "--road-root", str(world / "data_road"), "--raw-root", str(world), "--out", str(out)]
+    if helper_dir is None:
+        return [sys.executable, "-m", "roadseg_cli.adi_prep_main", *args, *extra]
+    code = (
+        f"import sys; sys.path.insert(0, {str(helper_dir)!r}); import slow_index; slow_index.install(); "
+        "from roadseg_cli.adi_prep_main import main; main()"
+    )
+    return [sys.executable, "-c", code, *args, *extra]
+
+
+def _killed_while_indexing(world: Path, tmp_path: Path) -> tuple[str, list[int], Path]:
+    """Start match-road with 2 workers on slow images, SIGKILL it while they index; (everything the parent and its
+    workers printed, the worker pids, the mapping path)."""
+    (tmp_path / "slow_index.py").write_text(_SLOW_INDEX)
+    out = tmp_path / "out" / "mapping.txt"
+    out.parent.mkdir()
+    proc = subprocess.Popen(
+        _match_road_cmd(world, out, tmp_path, "--workers", "2"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
+    marks = tmp_path / "marks"
+    # 6 of the 15 raw images begun by 2 workers: at least 4 done and handed to the parent
+    _wait_for(lambda: marks.is_dir() and len(list(marks.iterdir())) >= 6, "6 raw images being indexed")
+    children = [
+        int(p) for p in subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+    ]
+    os.kill(proc.pid, signal.SIGKILL)
+    text, _ = proc.communicate(timeout=120)  # EOF only once every holder of the pipe (the workers too) is gone
+    return text, children, out
+
+
+@pytest.mark.slow
+def test_kill_9_of_match_road_leaves_its_workers_quiet(match_world, tmp_path):
+    text, children, out = _killed_while_indexing(match_world, tmp_path)
+    assert children, "no worker processes"
+    _wait_for(lambda: not any(_alive(c) for c in children), "the workers to exit", timeout=30)
+    assert "Traceback" not in text and "BrokenPipe" not in text and "leaked semaphore" not in text, text
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_match_road_killed_while_indexing_goes_on_from_the_saved_index(match_world, tmp_path):
+    _, _, out = _killed_while_indexing(match_world, tmp_path)
+    assert out.with_name(out.name + ".index.npz").exists(), "no partial index saved"
+    res = subprocess.run(_match_road_cmd(match_world, out, None), capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "took over the stale lock" in res.stderr, res.stderr
+    cached = int(res.stdout.split(" raw images (")[1].split(" from")[0])
+    assert cached >= 1, res.stdout  # the images indexed before the kill are not redone
+    clean = tmp_path / "clean.txt"
+    res = subprocess.run(_match_road_cmd(match_world, clean, None), capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0 and "(0 from" in res.stdout, res.stdout + res.stderr
+    assert out.read_text() == clean.read_text()
+
+
+def test_match_road_workers_die_with_their_parent():
+    """match-road's pool initializer asks for SIGTERM at the parent's death, ignores Ctrl-C and ends silently on
+    a broken pipe (deterministic; the kill -9 case above catches a worker in the act)."""
+    code = (
+        "import ctypes, signal; from adi_prep.readers.road_match.parallel import _init_worker; _init_worker(); "
+        "libc = ctypes.CDLL('libc.so.6'); sig = ctypes.c_int(); libc.prctl(2, ctypes.byref(sig)); "
+        "print(sig.value == signal.SIGTERM, signal.getsignal(signal.SIGINT) == signal.SIG_IGN, "
+        "signal.getsignal(signal.SIGPIPE) == signal.SIG_DFL)"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert res.stdout.split() == ["True", "True", "True"], res.stdout + res.stderr
+
+
 # ---- roadseg train interrupted by each signal: --resume gives the uninterrupted run's weights ------------------
 
 

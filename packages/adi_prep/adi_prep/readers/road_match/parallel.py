@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import multiprocessing
+import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import AbstractContextManager, nullcontext
 from typing import Any
@@ -17,11 +18,32 @@ def _init_worker() -> None:
     cv2.setNumThreads(1)  # one process per core: no thread pools inside
 
 
+#: the -W option the resource tracker of spawned pools starts with (see _quiet_resource_tracker)
+_TRACKER_WARNING = "ignore:resource_tracker:UserWarning"
+
+
+def _quiet_resource_tracker() -> None:
+    """Start multiprocessing's resource tracker (it inherits sys.warnoptions) without its warning about the
+    pool's semaphores: after a kill -9 of this process it removes them and would say so on the terminal."""
+    from multiprocessing import resource_tracker
+
+    added = _TRACKER_WARNING not in sys.warnoptions
+    if added:
+        sys.warnoptions.append(_TRACKER_WARNING)
+    try:
+        resource_tracker.ensure_running()
+    finally:
+        if added:
+            sys.warnoptions.remove(_TRACKER_WARNING)
+
+
 def worker_pool(workers: int) -> AbstractContextManager[Any]:
     """A pool of ``workers`` spawned processes, or a null context giving 1 when workers <= 1.  Spawned, not
-    forked: forking a process that has run OpenCV's or BLAS's thread pools can deadlock the children."""
+    forked: forking a process that has run OpenCV's or BLAS's thread pools can deadlock the children.  Its
+    workers exit quietly when this process dies (die_with_parent)."""
     if workers <= 1:
         return nullcontext(1)
+    _quiet_resource_tracker()
     return multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker)
 
 
