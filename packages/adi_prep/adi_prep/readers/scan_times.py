@@ -22,24 +22,20 @@ TIMESTAMP_FALLBACKS = ("none", "oxts")
 
 
 class TimestampFallbackError(KittiFormatError):
-    """A bad timestamps file that ``fallback='oxts'`` would go past: ``str()`` ends with ``hint`` (the option
-    of `adi-prep kitti`, `road` and `poses`); a command without that option reports ``without_hint()``."""
+    """A bad timestamps file that ``fallback='oxts'`` would go past: the message ends with the hint to pass
+    ``--timestamp-fallback oxts`` (an option of `adi-prep kitti`, `road` and `poses`); a command without that
+    option reports ``without_hint()`` (``bare``: the problem alone)."""
 
-    def __init__(self, path: str | Path, problem: str, hint: str = "") -> None:
+    def __init__(self, path: str | Path, problem: str, bare: str | None = None) -> None:
         super().__init__(path, problem)
-        self.hint = hint
-        if hint:
-            self.args = (f"{self.path}: {problem}; {hint}",)
-
-    def __str__(self) -> str:
-        return str(self.args[0])
+        self.bare = problem if bare is None else bare
 
     def __reduce__(self):  # pickled by worker processes with the three-argument constructor
-        return (type(self), (self.path, self.problem, self.hint))
+        return (type(self), (self.path, self.problem, self.bare))
 
     def without_hint(self) -> KittiFormatError:
         """The same error without the option hint."""
-        return KittiFormatError(self.path, self.problem)
+        return KittiFormatError(self.path, self.bare)
 
 
 @dataclass
@@ -127,9 +123,8 @@ def camera_time_problems(drive, fallback: str = "none") -> list[str]:
             )
     except KittiFormatError as exc:
         if fallback != "oxts":
-            raise TimestampFallbackError(
-                exc.path, f"{exc.problem}; the drive looks damaged", "pass --timestamp-fallback oxts to go on"
-            ) from None
+            bare = f"{exc.problem}; the drive looks damaged"
+            raise TimestampFallbackError(exc.path, f"{bare} (pass --timestamp-fallback oxts to go on)", bare) from None
         return [f"{exc.path}: {exc.problem} (image stamps are not used; went on under --timestamp-fallback oxts)"]
     return []
 
@@ -155,13 +150,13 @@ def _velodyne_or_oxts(drive, fallback: str) -> ScanTimes:
         bad = first_non_increasing(ns)
         if bad is not None:
             how = "repeats" if ns[bad] == ns[bad - 1] else "goes back"
-            raise KittiFormatError(
-                path, f"line {bad + 1}: the stamp {how} (line {bad}: a repeated, swapped or edited line)"
+            bare = f"line {bad + 1}: the stamp {how} (line {bad}: a repeated, swapped or edited line"
+            # the full text is also what a fallback run records (params.problems): kept as it was
+            raise TimestampFallbackError(
+                path, f"{bare}; pass --timestamp-fallback oxts to use the OXTS stamps)", bare + ")"
             )
     except KittiFormatError as exc:
         if fallback != "oxts":
-            raise TimestampFallbackError(
-                exc.path, exc.problem, "pass --timestamp-fallback oxts to use the OXTS stamps"
-            ) from None
+            raise
         return _oxts_stamps(drive, n_scans, f"{exc.path}: {exc.problem}")
     return ScanTimes(ns, "velodyne")
