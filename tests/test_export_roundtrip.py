@@ -83,6 +83,7 @@ def test_exported_program_round_trip_without_the_project(ckpt, tmp_path):
 
 
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")  # torch.jit is deprecated: the format exists on request
+@pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning")  # the input checks trace as constants (known)
 def test_torchscript_round_trip(ckpt, tmp_path):
     out = tmp_path / "m.ts"
     r = CliRunner().invoke(roadseg, ["export", "--ckpt", str(ckpt), "--format", "torchscript", "--out", str(out)])
