@@ -149,3 +149,16 @@ def move_drive(records, lat0_deg: float, lon0_deg: float, heading_deg: float = 0
     for k, name in enumerate(("ax", "ay", "az")):
         out[name] = np.asarray(r[name], dtype=float) + f_shift[:, k]
     return out
+
+
+#: the smallest `roadseg paper` run of the fault cases: one step of one epoch at 64 x 192 on the CPU
+PAPER_TINY = ["--backbone", "hrnet_w18_small_v2", "--epochs", "1", "--height", "64", "--width", "192"] + [
+    "--batch-size",
+    "2",
+    "--workers",
+    "0",
+    "--max-steps-per-epoch",
+    "1",
+    "--device",
+    "cpu",
+]

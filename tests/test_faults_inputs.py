@@ -14,7 +14,16 @@ import h5py
 import numpy as np
 import pytest
 from adi_prep._testing.fakedrive import FakeDriveConfig, write_fake_drive
-from fault_support import clean_error, copy_drive, no_traceback, png_bytes, run, snapshot, written_outside
+from fault_support import (
+    PAPER_TINY,
+    clean_error,
+    copy_drive,
+    no_traceback,
+    png_bytes,
+    run,
+    snapshot,
+    written_outside,
+)
 from roadseg_cli.adi_prep_main import main as adi_prep
 
 
@@ -412,18 +421,6 @@ def test_road_with_a_mapping_that_maps_no_frame_refuses_temporal_adis(road_world
         assert "maps none of the" in res.output and "single-scan (standard) ADIs" in res.output, res.output
 
 
-_TINY_PAPER = ["--backbone", "hrnet_w18_small_v2", "--epochs", "1", "--height", "64", "--width", "192"] + [
-    "--batch-size",
-    "2",
-    "--workers",
-    "0",
-    "--max-steps-per-epoch",
-    "1",
-    "--device",
-    "cpu",
-]
-
-
 @pytest.mark.parametrize("which", ["--raw EMPTY", "--mapping of no frame"])
 def test_paper_refuses_a_temporal_configuration_without_raw_drives(road_world, tmp_path, which):
     from roadseg_cli.roadseg_main import main as roadseg
@@ -434,7 +431,7 @@ def test_paper_refuses_a_temporal_configuration_without_raw_drives(road_world, t
     extra = ["--raw", empty]
     if which != "--raw EMPTY":
         extra = ["--mapping", _mapping_of_other_frames(road_world, tmp_path)]
-    res = run(roadseg, "paper", "--kitti", road_world, "--out", out, *extra, *_TINY_PAPER)
+    res = run(roadseg, "paper", "--kitti", road_world, "--out", out, *extra, *PAPER_TINY)
     if which == "--raw EMPTY":
         clean_error(res, str(empty), "--raw holds no raw drives", "temporal configuration paper-fusion-sd-n")
     else:

@@ -20,7 +20,7 @@ import h5py
 import pytest
 import torch
 from adi_prep._testing.fakedrive import FakeDriveConfig, write_fake_drive
-from fault_support import clean_error, no_traceback, run, snapshot
+from fault_support import PAPER_TINY, clean_error, no_traceback, run, snapshot
 from roadseg_cli.adi_prep_main import main as adi_prep
 from roadseg_cli.roadseg_main import main as roadseg
 from roadseg_model._testing.toy_cache import toy_frames, write_cache
@@ -632,17 +632,6 @@ def test_resume_never_rewrites_the_recorded_epochs(two_epoch_run, tmp_path):
 
 
 # ---- second pass 5: `roadseg paper` records each step's inputs; a rerun with others is refused (or --redo) -------
-
-PAPER_TINY = ["--backbone", "hrnet_w18_small_v2", "--epochs", "1", "--height", "64", "--width", "192"] + [
-    "--batch-size",
-    "2",
-    "--workers",
-    "0",
-    "--max-steps-per-epoch",
-    "1",
-    "--device",
-    "cpu",
-]
 
 
 def _synth_kitti(root: Path) -> Path:

@@ -89,6 +89,11 @@ def decide(
     )
 
 
+def _ambiguous(split: str, name: str, why: str, candidates: Sequence[Candidate]) -> FrameMatch:
+    """An AMBIGUOUS verdict with its reason and the candidates it weighed."""
+    return FrameMatch(split, name, AMBIGUOUS, None, None, None, why, tuple(candidates))
+
+
 def _decide(split: str, name: str, candidates: Sequence[Candidate], cfg: MatchConfig, reason: str) -> FrameMatch:
     def unmatched(why: str) -> FrameMatch:
         return FrameMatch(split, name, UNMATCHED, None, None, None, why, tuple(candidates))
@@ -111,16 +116,12 @@ def _decide(split: str, name: str, candidates: Sequence[Candidate], cfg: MatchCo
             return unmatched("no raw candidate with an image or an agreeing scan")
         b = max(with_img, key=lambda c: c.ncc)
         if b.pixels_identical and b.scan == SCAN_DIFFERS:  # the same image file: its drive is on disk
-            return FrameMatch(
+            return _ambiguous(
                 split,
                 name,
-                AMBIGUOUS,
-                None,
-                None,
-                None,
                 f"scan and image disagree: {b.label} has image pixels identical but its velodyne scan differs "
                 f"({b.scan_detail}); one of the two scans was changed",
-                tuple(candidates),
+                candidates,
             )
         why = [f"NCC {b.ncc:.4f}" + (f" < min score {cfg.min_score:g}" if b.ncc < cfg.min_score else "")]
         if b.scan == SCAN_DIFFERS:
@@ -130,16 +131,12 @@ def _decide(split: str, name: str, candidates: Sequence[Candidate], cfg: MatchCo
         )
     best = accepted[0]
     if best.scan in strong and not best.pixels_identical and not np.isnan(best.ncc) and best.ncc < cfg.min_score:
-        return FrameMatch(
+        return _ambiguous(
             split,
             name,
-            AMBIGUOUS,
-            None,
-            None,
-            None,
             f"scan and image disagree: {best.label} has {best.scan_detail} but image NCC "
             f"{best.ncc:.4f} < min score {cfg.min_score:g}",
-            tuple(accepted),
+            accepted,
         )
     # rivals among every candidate the scans do not rule out, also those below min score: a runner-up close to the
     # best makes the best unsafe even when it alone passes
