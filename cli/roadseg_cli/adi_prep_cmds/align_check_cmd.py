@@ -136,8 +136,7 @@ def align_check(
         from adi_prep.geometry.alignment_report import markdown, write_report
 
         paths = write_report(rep, out_dir, title)
-        for f in pictures:
-            paths[f"adi_{f}"] = _picture(drive_dir, check, f, out_dir)
+        paths.update(_pictures(drive_dir, check, pictures, out_dir))
     for p in problems + rep.problems:
         click.echo(f"warning: {p}", err=True)
     click.echo(markdown(rep, title))
@@ -167,8 +166,11 @@ def _run(drive_dir: Path, files, sources, frames_spec, lags, deskew):
     return rep, f"{drive_dir.name}{' (deskewed)' if deskew else ''}", problems, check
 
 
-def _picture(drive_dir: Path, check, frame: int, out_dir: Path) -> Path:
-    """adi_<frame>.png: the frame's 3-channel ADI with each pose source (cache.export.pose_comparison)."""
+def _pictures(drive_dir: Path, check, frames: list[int], out_dir: Path) -> dict[str, Path]:
+    """adi_<frame>.png per frame: its 3-channel ADI with each pose source (cache.export.pose_comparison); the
+    sources' poses are estimated once for all frames."""
+    if not frames:
+        return {}
     from adi_prep.cache.export import pose_comparison
     from adi_prep.geometry.drive_alignment import drive_poses
     from adi_prep.geometry.projection import velo_to_image_matrix
@@ -177,20 +179,15 @@ def _picture(drive_dir: Path, check, frame: int, out_dir: Path) -> Path:
 
     drive = RawDrive(drive_dir)
     ids = drive.frame_ids
-    if not 0 <= frame < len(ids):
-        raise click.BadParameter(f"{frame}: the drive has frames 0..{len(ids) - 1}", param_hint="--adi-frames")
     poses, _, _, _ = drive_poses(drive, check)
     c = drive.calib
-    img = pose_comparison(
-        lambda s: drive.velodyne(int(ids[s])),
-        poses,
-        frame,
-        c.T_velo_imu,
-        velo_to_image_matrix(c.P_rect_20, c.R_rect_00, c.T_cam0_velo_unrect),
-        c.image_size(2),
-    )
-    path = out_dir / f"adi_{frame}.png"
-    tmp = out_dir / f".tmp.adi_{frame}.png"
-    write_image(tmp, img)
-    tmp.replace(path)
-    return path
+    P = velo_to_image_matrix(c.P_rect_20, c.R_rect_00, c.T_cam0_velo_unrect)
+    out = {}
+    for frame in frames:
+        img = pose_comparison(lambda s: drive.velodyne(int(ids[s])), poses, frame, c.T_velo_imu, P, c.image_size(2))
+        path = out_dir / f"adi_{frame}.png"
+        tmp = out_dir / f".tmp.adi_{frame}.png"
+        write_image(tmp, img)
+        tmp.replace(path)
+        out[f"adi_{frame}"] = path
+    return out
