@@ -8,12 +8,13 @@ from __future__ import annotations
 from pathlib import Path
 
 #: adi_prep's stages in import order: each may import the ones before it (tests/test_import_contract.py)
-STAGES = ["readers", "navigation", "geometry", "adi", "cache", "synth"]
+STAGES = ["readers", "navigation", "geometry", "adi", "sources", "cache", "synth"]
 WHAT = {
     "readers": "KITTI raw / road / Cityscapes files,\ncalibration, timestamps, match-road",
     "navigation": "Earth model, so3, INS (NED),\nINS/GNSS filter, RTS smoother, poses",
     "geometry": "scan-to-scan transforms,\nprojection P·R·T",
     "adi": "ADI formula, temporal / PLARD /\ndense ADI, depth + normal targets",
+    "sources": "one protocol, a registry:\nKITTI raw, rig folder, ROS bags",
     "cache": "jobs, compute, one runner,\nwriter (locked, checksummed)",
     "synth": "the synthetic KITTI world\n(imports every stage)",
 }

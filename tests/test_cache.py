@@ -15,10 +15,11 @@ from adi_prep.cache import compute
 from adi_prep.cache.compute import compute_frame
 from adi_prep.cache.inspect import describe_cache
 from adi_prep.cache.jobs import PrepConfig, RunOptions
-from adi_prep.cache.raw_drive import drive_frame_jobs, drive_poses, run_kitti
 from adi_prep.cache.reader import read_frame
+from adi_prep.cache.source_run import run_source, source_frame_jobs, source_frames, source_poses
 from adi_prep.cache.writer import CacheError, partial_path
 from adi_prep.readers import KittiFormatError, RawDrive, read_poses_txt
+from adi_prep.sources.kitti_raw import KittiRawSource
 
 N_FRAMES = 5
 
@@ -38,6 +39,26 @@ def full_cache(fake_drive, tmp_path_factory) -> Path:
 
 
 GT = PrepConfig(pose_source="groundtruth")
+
+
+def run_kitti(
+    drive: Path, out: Path, config: PrepConfig, frames: str | None = None, options: RunOptions = RunOptions()
+):
+    """The kitti command's library call."""
+    return run_source(KittiRawSource(drive), str(out), config, frames, options)
+
+
+def drive_poses(drive: Path, source: str):
+    """(source, frames, poses) of a raw drive for a pose source."""
+    src = KittiRawSource(drive)
+    refs = source_frames(src)
+    return src, refs, source_poses(src, refs, source)[0]
+
+
+def drive_job(sp, k: int, cfg: PrepConfig):
+    """The job of drive position k."""
+    src, refs, poses = sp
+    return source_frame_jobs(src, refs, [k], poses, cfg)[0]
 
 
 def test_layout_follows_the_architecture(full_cache, fake_drive):
@@ -76,8 +97,7 @@ def test_layout_follows_the_architecture(full_cache, fake_drive):
 
 def test_round_trip_equals_the_computed_frame(full_cache, fake_drive):
     drive = RawDrive(fake_drive)
-    poses, _ = drive_poses(drive, "groundtruth")
-    job = drive_frame_jobs(drive, [3], poses, GT)[0]
+    job = drive_job(drive_poses(fake_drive, "groundtruth"), 3, GT)
     rec = compute_frame(job, GT)
     fr = read_frame(full_cache, 3)
     assert fr["frame_id"] == "0000000003"
@@ -199,14 +219,13 @@ def test_shards_and_workers(full_cache, fake_drive, tmp_path):
 def test_static_structure_coincides_with_true_poses_more_than_with_oxts(fake_drive):
     """Channels t-1, t-2 registered with the true poses line up with channel t on the static street; with the
     fake drive's OXTS solution (0.15 m / 0.23 deg random errors) they line up less."""
-    drive = RawDrive(fake_drive)
     agreement = {}
     for source in ("groundtruth", "oxts"):
-        poses, _ = drive_poses(drive, source)
+        sp = drive_poses(fake_drive, source)
         cfg = PrepConfig(pose_source=source)
         fractions = []
         for t in (2, 3, 4):
-            rec = compute_frame(drive_frame_jobs(drive, [t], poses, cfg)[0], cfg)
+            rec = compute_frame(drive_job(sp, t, cfg), cfg)
             adi, valid = rec.adi.astype(np.float32), rec.adi_valid
             for c in (1, 2):
                 # static structure: pixels where channel 0 shows a wall/box edge (ADI > 0.2)
@@ -236,11 +255,11 @@ def test_registered_scans_land_on_the_known_surfaces(fake_drive):
     from adi_prep.base import rigid
     from adi_prep.readers import read_velodyne_bin
 
-    drive = RawDrive(fake_drive)
-    poses, _ = drive_poses(drive, "groundtruth")
-    job = drive_frame_jobs(drive, [4], poses, GT)[0]
+    sp = drive_poses(fake_drive, "groundtruth")
+    poses = sp[2]
+    job = drive_job(sp, 4, GT)
     path, T = job.channels[2][0]
-    assert path.name == "0000000002.bin"
+    assert Path(path).name == "0000000002.bin"
     pts = read_velodyne_bin(path)[:, :3].astype(np.float64)
     world = rigid.apply(poses[4] @ rigid.invert(T_velo_imu()) @ T, pts)
     ground = world[:, 2] < 0.2
@@ -254,8 +273,7 @@ def test_registered_scans_land_on_the_known_surfaces(fake_drive):
     face &= (world[:, 0] > 10.0) & (world[:, 0] < 14.0)
     assert face.sum() > 50 and np.median(np.abs(world[face, 0] - 12.0)) < 0.01
     # with the noisy OXTS poses the same points miss the ground by more
-    poses_o, _ = drive_poses(drive, "oxts")
-    _, T_o = drive_frame_jobs(drive, [4], poses_o, PrepConfig(pose_source="oxts"))[0].channels[2][0]
+    _, T_o = drive_job(drive_poses(fake_drive, "oxts"), 4, PrepConfig(pose_source="oxts")).channels[2][0]
     world_o = rigid.apply(poses[4] @ rigid.invert(T_velo_imu()) @ T_o, pts)
     assert np.median(np.abs(world_o[ground, 2])) > 3 * np.median(np.abs(world[ground, 2]))
 

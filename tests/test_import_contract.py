@@ -1,7 +1,7 @@
 """The pipeline's import contract (docs/architecture.md): a stage imports only the stages before it.
 
-adi_prep: readers -> navigation -> geometry -> adi -> cache; synth (the synthetic world) may use them all, and
-nothing in adi_prep imports synth. roadseg_model imports of adi_prep only the modules both packages share
+adi_prep: readers -> navigation -> geometry -> adi -> sources -> cache; synth (the synthetic world) may use them
+all, and nothing in adi_prep imports synth. roadseg_model imports of adi_prep only the modules both packages share
 (SHARED_MODULES: the cache format, the contract between the packages, and the base layer). input_guard (the
 checks of untrusted inputs both libraries share) imports only the standard library, numpy, h5py, the cache
 format and the base layer. The shared modules themselves import only the standard library, numpy, h5py and each
@@ -15,7 +15,7 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-ADI_ORDER = ["readers", "navigation", "geometry", "adi", "cache", "synth"]
+ADI_ORDER = ["readers", "navigation", "geometry", "adi", "sources", "cache", "synth"]
 #: modules allowed to break the order, with the reason; the list may only shrink
 ALLOWED: dict[str, str] = {}
 

@@ -50,7 +50,7 @@ def test_real_samples_labels_and_calibration(road_sample_root, tmp_path):
     out = tmp_path / "t.h5"
     res = run("road", "--road-root", road_sample_root, "--out", out, "--split", "train", "--allow-missing-scans")
     assert res.exit_code == 0, res.output
-    assert "no velodyne scan" in res.output
+    assert "no LiDAR scan" in res.output
     with h5py.File(out, "r") as f:
         assert [x.decode() for x in f["frame_ids"][()]] == ["um_000000"]
         assert [x.decode() for x in f["categories"][()]] == ["um"]

@@ -17,6 +17,7 @@ from adi_prep.cache.runner import WorkItem, fill_cache, run_frames
 from adi_prep.cache.writer import CacheSpec, CacheWriter, FrameRecord
 from adi_prep.readers import KittiFormatError
 from adi_prep.readers.calib import RawCalib, RoadCalib
+from adi_prep.sources.kitti_raw import KittiRawSource
 
 H, W = 4, 6
 NAMES = ["a", "b", "c", "d", "e"]
@@ -185,7 +186,7 @@ def test_frame_calib_from_raw_calibration_has_no_road_plane():
         velo_to_cam={"R": ROT.ravel(), "T": np.array([0.1, -0.2, -0.3])},
         imu_to_velo={"R": ROT.ravel(), "T": np.array([-0.8, 0.3, 0.9])},
     )
-    fc = FrameCalib.from_raw(c)
+    fc = FrameCalib.from_camera(KittiRawSource.camera_of(c))
     np.testing.assert_array_equal(fc.P2, P2)
     np.testing.assert_array_equal(fc.R0_rect, np.eye(4))
     np.testing.assert_array_equal(fc.Tr_velo_to_cam, _rt([0.1, -0.2, -0.3]))

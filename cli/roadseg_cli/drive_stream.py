@@ -88,10 +88,9 @@ def prepared_frames(jobs: list, prep, workers: int):
 def drive_jobs(loaded, drive_path: Path, prep, bev: bool) -> tuple[list, float]:
     """The drive's per-frame jobs (labels off) and the seconds its pose estimation took (temporal ADI only)."""
     try:
-        from adi_prep.cache.raw_drive import JobOptions, drive_frame_jobs, drive_poses
-        from adi_prep.readers import KittiFormatError, RawDrive
-        from adi_prep.readers.images import png_size
-        from adi_prep.readers.scan_times import scan_times
+        from adi_prep.cache.source_run import JobOptions, image_size, source_frame_jobs, source_frames, source_poses
+        from adi_prep.readers import KittiFormatError
+        from adi_prep.sources.registry import open_source
     except ImportError as exc:  # pragma: no cover - adi_prep is part of this repository
         raise click.ClickException(f"--drive needs adi_prep's per-frame pipeline ({exc})") from exc
     from adi_prep.cache.writer import CacheError
@@ -101,21 +100,22 @@ def drive_jobs(loaded, drive_path: Path, prep, bev: bool) -> tuple[list, float]:
     if bev:  # before any work: the drive's poses can take minutes
         raise click.ClickException(f"{drive_path}: raw drives have no Tr_cam_to_road: --bev needs road frames")
     try:
-        drive = RawDrive(drive_path)
+        source = open_source(drive_path, "kitti", {"timestamp_fallback": prep.timestamp_fallback})
         t0 = time.perf_counter()
         temporal = loaded.cfg.uses_lidar and prep.adi_mode == "temporal"
-        times = scan_times(drive, prep.timestamp_fallback)  # read once for the poses and the jobs
+        refs = source_frames(source)
         # standard ADI / RGB-only models need no registration of earlier scans: identity poses, standard jobs
         if temporal:
-            poses, problems = drive_poses(drive, prep.pose_source, prep.timestamp_fallback, times)
+            poses, problems = source_poses(source, refs, prep.pose_source)
         else:
-            poses, problems = np.tile(np.eye(4), (len(drive), 1, 1)), list(times.problems)
+            poses, problems = np.tile(np.eye(4), (len(refs), 1, 1)), source.problems()
         for p in dict.fromkeys(problems):
             click.echo(f"warning: {p}", err=True)
         pose_s = time.perf_counter() - t0
-        size = png_size(drive.image_path(int(drive.frame_ids[0])))  # every image must have the first one's size
-        how = JobOptions(labels=False, times=times, image_size=size)
-        jobs = drive_frame_jobs(drive, range(len(drive)), poses, prep, how)
+        reader = source.reader()
+        size = image_size(reader, refs[0].image)  # every image must have the first one's size
+        how = JobOptions(labels=False, image_size=size, reader=reader)
+        jobs = source_frame_jobs(source, refs, range(len(refs)), poses, prep, how)
     except (KittiFormatError, CacheError, ValueError, FileNotFoundError) as exc:
         # predict takes the training caches' scan-time policy: it has no --timestamp-fallback to suggest
         raise click.ClickException(f"{drive_path}: {without_option_hint(exc)}") from exc

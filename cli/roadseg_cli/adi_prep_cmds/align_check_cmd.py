@@ -27,7 +27,7 @@ def _parse_poses(values: tuple[str, ...]) -> list[tuple[str, Path]]:
 
 def _frames(spec: str | None, n: int) -> list[int]:
     """The positions of ``--frames A:B`` (kitti's slice semantics, cache.raw_drive.parse_frames), never empty."""
-    from adi_prep.cache.raw_drive import parse_frames
+    from adi_prep.cache.source_run import parse_frames
 
     try:
         frames = list(parse_frames(spec, n))

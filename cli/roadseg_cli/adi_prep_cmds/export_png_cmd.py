@@ -23,8 +23,8 @@ def export_png(cache: Path, out: Path, frames: str | None, max_depth: float) -> 
     colormap, with titles), <frame>_depth.png (turbo colormap, black = unknown), <frame>_normals.png
     ((n + 1) / 2 as RGB, black = invalid) and <frame>_rgb.png."""
     from adi_prep.cache.export import export_pngs
-    from adi_prep.cache.raw_drive import parse_frames
     from adi_prep.cache.reader import cache_length
+    from adi_prep.cache.source_run import parse_frames
     from adi_prep.cache.writer import CacheError
 
     check_output(out, "dir")

@@ -213,9 +213,12 @@ def kitti(drive: Path, out: Path, frames: str | None, deskew: bool, **cache_opts
     rerunning the same command (written frames are skipped).  Labels come from groundtruth/road_mask of
     synthetic drives (255 = not evaluated elsewhere).
     """
-    from adi_prep.cache.raw_drive import run_kitti
+    from adi_prep.cache.source_run import run_input
 
     check_output(out)
     config, options = cache_job(cache_opts)
     config = dataclasses.replace(config, deskew=deskew)
-    run_and_report(run_kitti, out, drive_path=drive, config=config, frames=frames, options=options)
+    fallback = {"timestamp_fallback": config.timestamp_fallback}
+    run_and_report(
+        run_input, out, path=drive, kind="kitti", config=config, frames=frames, options=options, source_options=fallback
+    )

@@ -1,11 +1,12 @@
 """`make bench`: `adi-prep kitti` frames per second on one core, this code beside a baseline revision, one run.
 
-Each revision runs ``run_kitti`` (the command's library call) in its own process, pinned to one core, on the same
-KITTI-size synthetic drive, alternating revisions for ``repeats`` rounds (best of them: the least disturbed by the
-rest of a shared machine).  Reported per revision: the frame loop's throughput (what the command's own summary
-prints: frames / seconds of reading-to-HDF5, after the poses), the whole process (interpreter start, imports,
-poses, the loop) and whether the caches decode to byte-identical datasets.  The baseline is checked out with
-``git worktree`` into a temporary folder (skipped, with the reason, without git or the revision).
+Each revision runs the kitti command's library call (``run_input``; ``run_kitti`` before the source layer) in its
+own process, pinned to one core, on the same KITTI-size synthetic drive, alternating revisions for ``repeats``
+rounds (best of them: the least disturbed by the rest of a shared machine). Reported per revision: the frame loop's
+throughput (what the command's own summary prints: frames / seconds of reading-to-HDF5, after the poses), the whole
+process (interpreter start, imports, poses, the loop) and whether the caches decode to byte-identical datasets. The
+baseline is checked out with ``git worktree`` into a temporary folder (skipped, with the reason, without git or the
+revision).
 """
 
 from __future__ import annotations
@@ -27,8 +28,11 @@ DEFAULT_BASELINE = "f563cda"
 _DRIVER = """
 import json, sys, time
 from adi_prep.cache.jobs import PrepConfig, RunOptions
-from adi_prep.cache.raw_drive import run_kitti
-s = run_kitti(sys.argv[1], sys.argv[2], PrepConfig(), options=RunOptions(overwrite=True))
+try:  # this revision: a source through the registry; revisions before the source layer: run_kitti
+    from adi_prep.cache.source_run import run_input
+except ImportError:
+    from adi_prep.cache.raw_drive import run_kitti as run_input
+s = run_input(sys.argv[1], sys.argv[2], PrepConfig(), options=RunOptions(overwrite=True))
 print(json.dumps({"written": s.written, "loop_s": s.seconds}))
 """
 
@@ -39,7 +43,7 @@ def _pythonpath(root: Path) -> str:
 
 
 def _run_once(root: Path, drive: Path, out: Path, core: int | None) -> dict:
-    """One pinned process of ``run_kitti``: its loop figures and the whole process's wall seconds."""
+    """One pinned process of the kitti library call: its loop figures and the whole process's wall seconds."""
     env = dict(os.environ, PYTHONPATH=_pythonpath(root))
 
     def pin() -> None:  # in the child, before exec: one core
@@ -57,7 +61,7 @@ def _run_once(root: Path, drive: Path, out: Path, core: int | None) -> dict:
     )
     wall = time.perf_counter() - t0
     if res.returncode != 0:
-        raise RuntimeError(f"run_kitti at {root} failed: {res.stderr.strip().splitlines()[-1:]}")
+        raise RuntimeError(f"the kitti run at {root} failed: {res.stderr.strip().splitlines()[-1:]}")
     got = json.loads(res.stdout.strip().splitlines()[-1])
     return {"loop_s": got["loop_s"], "process_s": wall, "written": got["written"]}
 

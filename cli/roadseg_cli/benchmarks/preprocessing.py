@@ -24,10 +24,11 @@ from adi_prep.adi.multi import temporal_adi
 from adi_prep.adi.targets import point_normals
 from adi_prep.cache.compute import compute_frame
 from adi_prep.cache.jobs import PrepConfig, RunOptions
-from adi_prep.cache.raw_drive import drive_frame_jobs, drive_poses, run_kitti
+from adi_prep.cache.source_run import run_source, source_frame_jobs, source_frames, source_poses
 from adi_prep.cache.writer import CacheSpec, CacheWriter
 from adi_prep.geometry.projection import merge_projections, project_to_image, velo_to_image_matrix
-from adi_prep.readers import RawDrive, read_velodyne_bin
+from adi_prep.readers import read_velodyne_bin
+from adi_prep.sources.kitti_raw import KittiRawSource
 
 
 def _checksum_cost(records: list, tmp_path: Path, H: int, W: int) -> dict[str, float]:
@@ -74,10 +75,12 @@ def bench_preprocessing(quick: bool) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench_prep_") as tmp:
         tmp_path = Path(tmp)
         drive_path, source = _make_drive(tmp_path / "raw", frames)
-        drive = RawDrive(drive_path)
+        src = KittiRawSource(drive_path)
+        drive = src.drive
         config = PrepConfig(pose_source="groundtruth")
-        poses, _ = drive_poses(drive, "groundtruth")
-        jobs = drive_frame_jobs(drive, range(len(drive)), poses, config)
+        refs = source_frames(src)
+        poses, _ = source_poses(src, refs, "groundtruth")
+        jobs = source_frame_jobs(src, refs, range(len(refs)), poses, config)
         H, W = drive.image(0).shape[:2]
         per_frame = _stage_timings(jobs, config, tmp_path / "bench.h5", H, W)
         checksum = _checksum_cost(per_frame.pop("records"), tmp_path, H, W)
@@ -88,7 +91,9 @@ def bench_preprocessing(quick: bool) -> dict:
         normals_ref = _normals_vs_reference(jobs, config, P, H, W)
         # the whole command path (reading, targets, HDF5 write; ground-truth poses), one process
         t0, c0 = time.perf_counter(), time.process_time()
-        summary = run_kitti(drive_path, tmp_path / "whole.h5", config, options=RunOptions(overwrite=True))
+        summary = run_source(
+            KittiRawSource(drive_path), str(tmp_path / "whole.h5"), config, options=RunOptions(overwrite=True)
+        )
         whole_s, whole_cpu = time.perf_counter() - t0, time.process_time() - c0
 
     med = {k: _median(v) for k, v in per_frame["stages"].items()}

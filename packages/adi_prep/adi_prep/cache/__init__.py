@@ -1,9 +1,10 @@
-"""Cache: HDF5 training caches (write, resume, read, inspect) and the raw drive / road benchmark / Cityscapes ->
-cache pipeline.  The layout itself is ``adi_prep.cache_format``.
+"""Cache: HDF5 training caches (write, resume, read, inspect) and the source (adi_prep.sources) / road benchmark /
+Cityscapes -> cache pipeline.  The layout itself is ``adi_prep.cache_format``.
 
-The parent process builds one small, picklable ``jobs.FrameJob`` per frame (paths, transforms into frame t,
-calibration, label source); ``compute.compute_frame`` turns a job into a ``writer.FrameRecord`` (in the parent,
-or in a worker process with ``workers > 1``: ``runner``); only the parent writes the cache (``writer.CacheWriter``).
+The parent process builds one small, picklable ``jobs.FrameJob`` per frame (the source reader's keys, transforms
+into frame t, calibration, the reader itself); ``compute.compute_frame`` turns a job into a
+``writer.FrameRecord`` (in the parent, or in a worker process with ``workers > 1``: ``runner``); only the parent
+writes the cache (``writer.CacheWriter``).
 
 Missing and corrupt scans: by default the first unreadable scan stops the run with its path and problem.
 ``skip_bad``: a frame whose own scan (or image) cannot be read is reported and left out; an unreadable earlier
@@ -13,6 +14,7 @@ Modules: ``writer`` (CacheWriter, FrameRecord, CacheError: the resumable writer)
 (read_frame, cache_params, cache_length), ``inspect`` (describe_cache, for `adi-prep inspect`), ``export``
 (false-colour PNGs), ``jobs`` (PrepConfig, FrameCalib, FrameJob, RunSummary, parse_shard), ``compute``
 (compute_frame, JobCompute), ``runner`` (the write loop of every cache command and the one process pool:
-run_frames, fill_cache, computed), ``raw_drive`` (run_kitti), ``road_split`` (run_road, the split rule),
-``cityscapes``, ``allocator``, ``chunk_codec``.  Import names from the module that defines them.
+run_frames, fill_cache, computed), ``source_run`` (run_source: any adi_prep.sources input -> a cache),
+``road_split`` (run_road, the split rule), ``cityscapes``, ``allocator``, ``chunk_codec``.  Import names from
+the module that defines them.
 """

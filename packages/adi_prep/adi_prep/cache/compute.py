@@ -3,44 +3,28 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from adi_prep.adi.multi import channels_adi
 from adi_prep.adi.plard import plard_adi
-from adi_prep.adi.targets import (
-    depth_image,
-    label_from_ground_truth,
-    label_from_road_mask,
-    normals_image,
-    unknown_label,
-)
+from adi_prep.adi.targets import depth_image, normals_image, unknown_label
 from adi_prep.base.timer import StageTimer
 from adi_prep.cache.allocator import retain_freed_memory
 from adi_prep.cache.jobs import FrameJob, PrepConfig
 from adi_prep.cache.writer import FrameRecord
 from adi_prep.geometry.deskew import ScanTwist, deskew_scan
 from adi_prep.geometry.projection import Projection, merge_projections, project_to_image, velo_to_image_matrix
-from adi_prep.readers import (
-    KittiFormatError,
-    decode_road_gt,
-    read_image,
-    read_velodyne_bin,
-)
-
-# ---- per-frame computation ------------------------------------------------------------------------------------
-#: a scan with fewer points is empty or truncated, not data: a real HDL-64E sweep has ~120,000, the synthetic
-#: world's smallest test drives ~1,000 (README "Data layout")
-MIN_SCAN_POINTS = 100
+from adi_prep.readers.errors import InputFormatError
+from adi_prep.sources.protocol import MIN_SCAN_POINTS
 
 
-def _read_scan(path: Path) -> np.ndarray:
-    """A scan with at least MIN_SCAN_POINTS points (KittiFormatError naming the file otherwise)."""
-    pts = read_velodyne_bin(path)
+def _read_scan(job: FrameJob, key: str) -> np.ndarray:
+    """A scan with at least MIN_SCAN_POINTS points (InputFormatError naming the file otherwise)."""
+    pts = job.reader.read_scan(key)
     if len(pts) < MIN_SCAN_POINTS:
         what = "an empty file" if len(pts) == 0 else f"only {len(pts)} points"
-        raise KittiFormatError(path, f"{what} (a scan needs at least {MIN_SCAN_POINTS}): empty or truncated scan")
+        raise InputFormatError(key, f"{what} (a scan needs at least {MIN_SCAN_POINTS}): empty or truncated scan")
     return pts
 
 
@@ -53,18 +37,17 @@ def _deskewed(pts: np.ndarray, key: str, job: FrameJob) -> np.ndarray:
 
 
 def _read_channel(
-    candidates: list[tuple[Path, np.ndarray]], skip_bad: bool, notes: list[str], cache: dict, job: FrameJob
-) -> tuple[np.ndarray, np.ndarray, Path]:
+    candidates: list[tuple[str, np.ndarray]], skip_bad: bool, notes: list[str], cache: dict, job: FrameJob
+) -> tuple[np.ndarray, np.ndarray, str]:
     """The first readable candidate scan of a channel (only the first one unless skip_bad)."""
-    for j, (path, T) in enumerate(candidates):
-        key = str(path)
+    for j, (key, T) in enumerate(candidates):
         try:
             if key not in cache:
-                cache[key] = _deskewed(_read_scan(path), key, job)
+                cache[key] = _deskewed(_read_scan(job, key), key, job)
             if j:
-                notes.append(f"{candidates[0][0]}: unreadable, channel uses {path} instead")
-            return cache[key], T, path
-        except KittiFormatError as exc:
+                notes.append(f"{candidates[0][0]}: unreadable, channel uses {key} instead")
+            return cache[key], T, key
+        except InputFormatError as exc:
             if not skip_bad or j == len(candidates) - 1:
                 raise
             notes.append(str(exc))
@@ -72,44 +55,31 @@ def _read_channel(
 
 
 def _read_label(job: FrameJob, H: int, W: int) -> np.ndarray:
-    """The frame's training label from its road ground truth, its road mask, or all unknown."""
-    path = job.label_path
-    if job.label_kind == "none":
+    """The frame's training label from its reader, or all unknown for an unlabelled frame."""
+    if job.label is None:
         return unknown_label(H, W)
-    if path is None:
-        raise ValueError(f"frame {job.frame_id}: label kind {job.label_kind!r} without a label file")
-    if job.label_kind == "road_gt":
-        road, valid = decode_road_gt(read_image(path))
-        if road.shape != (H, W):
-            raise KittiFormatError(path, f"ground truth {road.shape} does not match the image {H}x{W}")
-        return label_from_ground_truth(road, valid)
-    if job.label_kind == "mask":
-        mask = read_image(path)
-        if mask.shape[:2] != (H, W):
-            raise KittiFormatError(path, f"road mask {mask.shape} does not match the image {H}x{W}")
-        return label_from_road_mask(mask)
-    return unknown_label(H, W)
+    return job.reader.read_label(job.label, H, W)
 
 
 def _read_scans(
     job: FrameJob, skip_bad: bool, notes: list[str], scan_cache: dict | None
-) -> list[tuple[np.ndarray, np.ndarray, Path]]:
-    """(points, T_t<-s, path) per channel ([] for a frame written without scans); evicts unused cache entries."""
-    scans: list[tuple[np.ndarray, np.ndarray, Path]] = []
+) -> list[tuple[np.ndarray, np.ndarray, str]]:
+    """(points, T_t<-s, key) per channel ([] for a frame written without scans); evicts unused cache entries."""
+    scans: list[tuple[np.ndarray, np.ndarray, str]] = []
     cache: dict = {} if scan_cache is None else scan_cache
     if job.channels and job.channels[0]:
         for cands in job.channels:
             got = _read_channel(cands, skip_bad if scans else False, notes, cache, job)
             scans.append(got)
     elif not job.allow_missing_scans:
-        raise KittiFormatError(
-            job.image_path.parent.parent / "velodyne" / f"{job.frame_id}.bin",
-            "velodyne scan not found (pass --allow-missing-scans to write the frame with empty LiDAR channels)",
+        raise InputFormatError(
+            job.missing_scan or job.source,
+            "LiDAR scan not found (pass --allow-missing-scans to write the frame with empty LiDAR channels)",
         )
     else:
-        notes.append(f"{job.frame_id}: no velodyne scan; LiDAR channels left empty")
+        notes.append(f"{job.frame_id}: no LiDAR scan; LiDAR channels left empty")
     if scan_cache is not None:
-        used = {str(path) for _, _, path in scans}
+        used = {key for _, _, key in scans}
         for key in [k for k in scan_cache if k not in used]:
             del scan_cache[key]
     return scans
@@ -165,15 +135,13 @@ def compute_frame(
     retain_freed_memory()  # once per process: no page faults on each frame's fresh temporaries
     timer = StageTimer()  # wall and process CPU seconds per stage (CPU: the honest figure on a shared machine)
     notes: list[str] = []
-    rgb = read_image(job.image_path)
+    rgb = job.reader.read_image(job.image)
     if rgb.ndim != 3:
-        raise KittiFormatError(job.image_path, f"expected a colour image, got shape {rgb.shape}")
+        raise InputFormatError(job.image, f"expected a colour image, got shape {rgb.shape}")
     H, W = rgb.shape[:2]
     if job.drive_image_size is not None and (H, W) != tuple(job.drive_image_size):
         h0, w0 = job.drive_image_size
-        raise KittiFormatError(
-            job.image_path, f"image is {W}x{H}, the drive's images are {w0}x{h0}: damaged or foreign"
-        )
+        raise InputFormatError(job.image, f"image is {W}x{H}, the drive's images are {w0}x{h0}: damaged or foreign")
     label = _read_label(job, H, W)
     scans = _read_scans(job, skip_bad, notes, scan_cache)
     timer.lap("reading")
@@ -185,8 +153,7 @@ def compute_frame(
     timer.restart()
     by_path: dict[str, Projection] = {}
     projections: list[Projection] = []
-    for pts, T, path in scans:
-        key = str(path)
+    for pts, T, key in scans:
         if key not in by_path:
             by_path[key] = project_to_image(pts, P, H, W, T_t_s=T, min_depth=config.adi.min_depth)
         projections.append(by_path[key])

@@ -17,8 +17,10 @@ from adi_prep.adi.targets import (
 )
 from adi_prep.base.progress import Progress
 from adi_prep.cache.writer import CacheError
-from adi_prep.readers.calib import RawCalib, RoadCalib
+from adi_prep.readers.calib import RoadCalib
 from adi_prep.readers.scan_times import TIMESTAMP_FALLBACKS
+from adi_prep.sources.protocol import FrameReader
+from adi_prep.sources.record import CameraRecord
 
 POSE_SOURCES = ("smoother", "filter", "oxts", "groundtruth")
 ROAD_SPLITS = ("train", "val", "test")
@@ -121,9 +123,9 @@ class FrameCalib:
     T_velo_imu: np.ndarray | None = None  # 4x4 IMU -> Velodyne, for the transforms between scans (not stored)
 
     @classmethod
-    def from_raw(cls, c: RawCalib) -> FrameCalib:
-        """A raw drive's calibration (camera 2; no road plane)."""
-        return cls(P2=c.P_rect_20, R0_rect=c.R_rect_00, Tr_velo_to_cam=c.T_cam0_velo_unrect, T_velo_imu=c.T_velo_imu)
+    def from_camera(cls, c: CameraRecord) -> FrameCalib:
+        """A source's camera record (no road plane)."""
+        return cls(P2=c.P_rect, R0_rect=c.R_rect, Tr_velo_to_cam=c.T_cam_lidar, T_velo_imu=c.T_lidar_imu)
 
     @classmethod
     def from_road(cls, c: RoadCalib) -> FrameCalib:
@@ -145,18 +147,19 @@ class FrameJob:
     frame_id: str
     source: str
     category: str
-    image_path: Path
-    # channel k (0 = t): candidate (scan path, T_velo(t)<-velo(s)) in order of preference; [] = no scan
-    channels: list[list[tuple[Path, np.ndarray]]]
+    image: str  # the reader's key of the image
+    # channel k (0 = t): candidate (scan key, T_lidar(t)<-lidar(s)) in order of preference; [] = no scan
+    channels: list[list[tuple[str, np.ndarray]]]
     calib: FrameCalib
-    label_kind: str = "none"  # "none" | "road_gt" | "mask"
-    label_path: Path | None = None
+    reader: FrameReader  # reads the keys (adi_prep.sources: the source's reader)
+    label: str | None = None  # the reader's key of the label (None: unlabelled)
     pose: np.ndarray | None = None
     timestamp_ns: int = 0
     standard: bool = False  # no temporal channels available (road frame without mapping): standard ADI
     allow_missing_scans: bool = False
-    drive_image_size: tuple[int, int] | None = None  # raw drives: (H, W) every image of the drive must have
-    # --deskew: scan path -> the scanner's (vx, vy, vz, wx, wy, wz) over its rotation (geometry.deskew)
+    missing_scan: str = ""  # where the frame's scan was looked for (the error of a frame without one)
+    drive_image_size: tuple[int, int] | None = None  # sequences: (H, W) every image of the sequence must have
+    # --deskew: scan key -> the scanner's (vx, vy, vz, wx, wy, wz) over its rotation (geometry.deskew)
     twists: dict[str, tuple[float, ...]] | None = None
     scan_period_s: float = 0.1
 

@@ -34,17 +34,20 @@ from adi_prep.cache.jobs import (
     RunSummary,
     parse_shard,
 )
-from adi_prep.cache.raw_drive import JobOptions, drive_frame_jobs, drive_poses
 from adi_prep.cache.runner import WorkItem, fill_cache, start_summary
+from adi_prep.cache.source_run import JobOptions, source_frame_jobs, source_frames, source_poses
 from adi_prep.cache.writer import CacheSpec, CacheWriter
 from adi_prep.readers import (
     KittiFormatError,
-    RawDrive,
     RoadDataset,
     read_road_mapping,
 )
 from adi_prep.readers.images import png_size
-from adi_prep.readers.scan_times import ScanTimes, scan_times
+from adi_prep.sources.kitti_raw import KittiFiles, KittiRawSource
+from adi_prep.sources.record import FrameRef
+
+#: the reader of road frames: KITTI files, labels from the benchmark's ground truth
+ROAD_FILES = KittiFiles("road_gt")
 
 
 @dataclass(frozen=True)
@@ -148,41 +151,42 @@ def _road_size(frames: list) -> tuple[int, int]:
 
 
 class _MappedDrives:
-    """The raw drives the mapping ties road frames to, each opened once with its poses and scan times."""
+    """The raw drives the mapping ties road frames to, each opened once with its frames and poses."""
 
     def __init__(self, raw_root: str | Path | None, config: PrepConfig, problems: list[str]) -> None:
         self.raw_root, self.config, self.problems = raw_root, config, problems
-        self.drives: dict[str, tuple[RawDrive, np.ndarray, ScanTimes]] = {}
+        self.drives: dict[str, tuple[KittiRawSource, list[FrameRef], np.ndarray]] = {}
 
-    def position(self, rel: str, index: int, name: str) -> tuple[RawDrive, np.ndarray, ScanTimes, int]:
-        """(drive, poses, scan times, drive position of frame ``index``) of the frame ``name`` maps to."""
+    def position(self, rel: str, index: int, name: str) -> tuple[KittiRawSource, list[FrameRef], np.ndarray, int]:
+        """(drive, its frames, poses, drive position of frame ``index``) of the frame ``name`` maps to."""
         if self.raw_root is None:
             raise ValueError(f"{name}: a mapped road frame needs --raw-root")
         key = str(Path(self.raw_root) / rel)
         try:
             if key not in self.drives:
-                drive = RawDrive(key)
-                times = scan_times(drive, self.config.timestamp_fallback)
-                poses, probs = drive_poses(drive, self.config.pose_source, self.config.timestamp_fallback, times)
+                src = KittiRawSource(key, self.config.timestamp_fallback)
+                refs = source_frames(src)
+                poses, probs = source_poses(src, refs, self.config.pose_source)
                 self.problems += [p for p in probs if p not in self.problems]
-                self.drives[key] = (drive, poses, times)
-            drive, poses, times = self.drives[key]
-            pos = int(np.flatnonzero(drive.frame_ids == index)[0]) if np.any(drive.frame_ids == index) else -1
+                self.drives[key] = (src, refs, poses)
+            src, refs, poses = self.drives[key]
+            ids = src.drive.frame_ids
+            pos = int(np.flatnonzero(ids == index)[0]) if np.any(ids == index) else -1
             if pos < 0:
-                raise PipelineError(drive.path, f"frame {index} (mapped from {name}) not in the drive")
+                raise PipelineError(src.drive.path, f"frame {index} (mapped from {name}) not in the drive")
         except KittiFormatError as exc:
             raise PipelineError(exc.path, exc.problem) from None
-        return drive, poses, times, pos
+        return src, refs, poses, pos
 
 
 def _mapped_job(f, slot: int, calib: FrameCalib, entry: tuple, drives: _MappedDrives, source: str) -> FrameJob:
     """The job of a road frame the mapping ties to a raw drive: scans t, t-1, t-2 and poses from that drive."""
-    drive, poses, times, pos = drives.position(entry[0], entry[1], f.name)
-    how = JobOptions(calib=calib, slots=[slot], frame_ids={slot: f.name}, labels=False, times=times)
-    job = drive_frame_jobs(drive, [pos], poses, drives.config, how)[0]
+    src, refs, poses, pos = drives.position(entry[0], entry[1], f.name)
+    how = JobOptions(calib=calib, slots=[slot], frame_ids={slot: f.name}, labels=False, reader=ROAD_FILES)
+    job = source_frame_jobs(src, refs, [pos], poses, drives.config, how)[0]
     job.source, job.category = source, f.category
-    job.image_path = f.image_path
-    job.label_kind, job.label_path = ("road_gt" if f.has_ground_truth else "none"), f.gt_path
+    job.image = str(f.image_path)
+    job.label = str(f.gt_path) if f.has_ground_truth else None
     return job
 
 
@@ -201,13 +205,14 @@ def _standard_job(f, slot: int, calib: FrameCalib, source: str, allow_missing_sc
         frame_id=f.name,
         source=source,
         category=f.category,
-        image_path=f.image_path,
-        channels=[[(vp, np.eye(4))]] if vp is not None else [],
+        image=str(f.image_path),
+        channels=[[(str(vp), np.eye(4))]] if vp is not None else [],
         calib=calib,
-        label_kind="road_gt" if f.has_ground_truth else "none",
-        label_path=f.gt_path,
+        reader=ROAD_FILES,
+        label=str(f.gt_path) if f.has_ground_truth else None,
         standard=True,
         allow_missing_scans=allow_missing_scans,
+        missing_scan=str(f.velodyne_candidates[0]),
     )
 
 
