@@ -10,6 +10,7 @@ from roadseg_cli.adi_prep_cmds import (
     match_road_cmd,
     poses_cmd,
     poses_fleet_cmd,
+    rig_cmd,
     road_cmd,
     synth_cmd,
 )
@@ -24,6 +25,7 @@ main = command_group(
         poses_fleet_cmd.poses_fleet,
         align_check_cmd.align_check,
         kitti_cmd.kitti,
+        rig_cmd.rig,
         road_cmd.road,
         cityscapes_cmd.cityscapes,
         export_png_cmd.export_png,

@@ -83,6 +83,8 @@ def describe_path(path: Path, camera: int = 2) -> tuple[str, int]:
         is_raw_root,
         is_road_folder,
     )
+    from adi_prep.sources.registry import open_source
+    from adi_prep.sources.rig import is_rig_folder
 
     if not path.exists():
         raise click.ClickException(f"{path}: no such file or folder")
@@ -92,6 +94,9 @@ def describe_path(path: Path, camera: int = 2) -> tuple[str, int]:
             return text, len(problems)
         if path.is_file():
             return _describe_file(path), 0
+        if is_rig_folder(path):  # a source kind's own description (sources.registry)
+            text, problems = open_source(path, "rig").describe()
+            return text, len(problems)
         if is_raw_drive(path):
             drive = RawDrive(path, camera=camera)
             _preload_oxts(drive)

@@ -87,6 +87,21 @@ import click
     type=click.FloatRange(0.0, 1.0, min_open=True),
     help="With --cityscapes: image size as a fraction of the real 1024x2048 (0.125: 128x256).",
 )
+@click.option(
+    "--rig",
+    "rig_dir",
+    default=None,
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Also write the drive as a rig folder here (docs/own_data_rig.md): the same scans, images and masks, "
+    "rig.yaml with KITTI's rectification, the true poses, a 100 Hz IMU and 5 Hz GNSS fixes.",
+)
+@click.option(
+    "--rig-scans",
+    default="bin",
+    show_default=True,
+    type=click.Choice(["bin", "pcd", "ply"]),
+    help="With --rig: the scans' file format (the same float32 numbers in each).",
+)
 def synth(
     out: Path,
     frames: int,
@@ -103,6 +118,8 @@ def synth(
     cityscapes: bool,
     city_frames: int,
     city_scale: float,
+    rig_dir: Path | None,
+    rig_scans: str,
 ) -> None:
     """Synthesise a KITTI-format drive with true poses, IMU biases and road masks; print its path last.
 
@@ -160,6 +177,19 @@ def synth(
             click.echo(f"road set: {road_root} (mapping: {road_root / 'road_mapping.txt'})")
         with click.progressbar(length=frames, label=f"drive {drive_number:04d}", file=sys.stderr) as bar:
             drive = synth_drive(out, cfg, progress=bar.update)
+        if rig_dir is not None:
+            _write_rig(drive, rig_dir, cfg, rig_scans, overwrite)
     except (SynthError, MotionError, KittiFormatError, OSError) as exc:
         raise click.ClickException(str(exc)) from exc
     click.echo(str(drive))
+
+
+def _write_rig(drive: Path, rig_dir: Path, cfg, scans: str, overwrite: bool) -> None:
+    """The drive just written as a rig folder (synth.rig_writer), its path echoed."""
+    from adi_prep.synth.drive import SynthError, drive_motion
+    from adi_prep.synth.rig_writer import RigWriteConfig, write_rig_folder
+
+    if rig_dir.exists() and not overwrite:
+        raise SynthError(f"{rig_dir}: already exists (use --overwrite to replace it)")
+    write_rig_folder(drive, rig_dir, drive_motion(cfg), RigWriteConfig(scan_format=f".{scans}", seed=cfg.seed))
+    click.echo(f"rig folder: {rig_dir}")

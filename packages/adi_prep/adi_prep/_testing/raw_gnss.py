@@ -10,10 +10,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from adi_prep.navigation.frames import D_FLU_FRD
-from adi_prep.navigation.gnss_ins import GnssFixes, ImuSamples, ned_offset
+from adi_prep.navigation.gnss_ins import GnssFixes, ImuSamples
 from adi_prep.synth.layout import LayoutConfig, make_layout
 from adi_prep.synth.motion import MotionResult, simulate_motion
 from adi_prep.synth.motion_config import MotionConfig
+from adi_prep.synth.rig_writer import antenna_fixes
 
 NS = 1_000_000_000
 
@@ -59,10 +60,6 @@ def raw_gnss_drive(
     if outage is not None:
         idx = idx[(t[idx] < outage[0]) | (t[idx] > outage[1])]
     lever = np.asarray(lever_arm_b, dtype=float)
-    rng = np.random.default_rng([seed, 17])
-    noise = rng.standard_normal((len(idx), 3)) * np.asarray(gnss_sigma_neu)
-    ant = np.stack(
-        [ned_offset(pos[i], C[i] @ lever + np.array([n[0], n[1], -n[2]])) for i, n in zip(idx, noise, strict=True)]
-    )
+    ant = antenna_fixes(pos[idx], C[idx], lever, gnss_sigma_neu, np.random.default_rng([seed, 17]))
     cov = np.broadcast_to(np.diag(np.square(gnss_sigma_neu)), (len(idx), 3, 3)).copy()
     return RawGnssDrive(ImuSamples(t, f_b, w_b), GnssFixes(t[idx], ant, cov), t, pos, C, lever, outage, m)

@@ -22,7 +22,7 @@ from adi_prep.readers.scan_times import TIMESTAMP_FALLBACKS
 from adi_prep.sources.protocol import FrameReader
 from adi_prep.sources.record import CameraRecord
 
-POSE_SOURCES = ("smoother", "filter", "oxts", "groundtruth")
+POSE_SOURCES = ("smoother", "filter", "oxts", "groundtruth", "given")
 ROAD_SPLITS = ("train", "val", "test")
 TRAIN_MAX_INDEX = 67  # public 3MT code: indices 000000-000067 of each category train, the rest validate
 TRAIN_FRACTION = 0.7  # categories without indices above 67 (small synthetic sets): the first 70 % train

@@ -232,9 +232,51 @@ def read_rig_yaml(path: str | Path) -> CameraRig:
     return check_rig(rig, str(path))
 
 
-def write_rig_yaml(rig: CameraRig, path: str | Path) -> Path:
-    """rig.yaml of a rig (the extrinsics it knows)."""
-    data = {
+@dataclass(frozen=True)
+class Rectification:
+    """A rectified rig's projection (rig.yaml ``rectification``): images already rectified, points projected with
+    P_rect · R_rect · T_cam_lidar as the devkit does (reference.md §1); a KITTI drive keeps its exact numbers."""
+
+    P_rect: np.ndarray  # (3, 4)
+    R_rect: np.ndarray  # (3, 3)
+
+
+def read_rectification(path: str | Path) -> Rectification | None:
+    """The optional ``rectification: {P_rect: 3x4, R_rect: 3x3}`` of a rig.yaml (None when absent); a rig with it
+    must have no distortion (its images are rectified already)."""
+    path = Path(path)
+    data = _load_yaml(path)
+    rect = data.get("rectification")
+    if rect is None:
+        return None
+    if not isinstance(rect, dict):
+        raise InputFormatError(path, "rectification is not a mapping with P_rect and R_rect")
+    P = _matrix(_key(rect, "P_rect", path, "rectification"), (3, 4), "rectification.P_rect", path)
+    R = _matrix(_key(rect, "R_rect", path, "rectification"), (3, 3), "rectification.R_rect", path)
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-5) or np.linalg.det(R) <= 0:
+        raise InputFormatError(path, "rectification.R_rect is not a rotation")
+    dist = (data.get("camera") or {}).get("distortion") or {}
+    if str(dist.get("model", "none")) != "none":
+        raise InputFormatError(path, "a rectification is given for images with distortion: rectified images have none")
+    return Rectification(P, R)
+
+
+#: the frames a rig folder's poses.txt may hold poses of (rig.yaml ``poses_frame``)
+POSES_FRAMES = ("imu", "lidar")
+
+
+def read_poses_frame(path: str | Path) -> str:
+    """rig.yaml's ``poses_frame``: whose poses T_world<-frame a rig folder's poses.txt holds (imu by default)."""
+    path = Path(path)
+    frame = str(_load_yaml(path).get("poses_frame", "imu"))
+    if frame not in POSES_FRAMES:
+        raise InputFormatError(path, f"poses_frame {frame!r} is not one of {POSES_FRAMES}")
+    return frame
+
+
+def write_rig_yaml(rig: CameraRig, path: str | Path, rectification: Rectification | None = None) -> Path:
+    """rig.yaml of a rig (the extrinsics it knows, and a rectification where given)."""
+    data: dict[str, Any] = {
         "format": RIG_FORMAT,
         "camera": {
             "name": rig.name,
@@ -246,6 +288,8 @@ def write_rig_yaml(rig: CameraRig, path: str | Path) -> Path:
         },
         "extrinsics": {k: _list(getattr(rig, k)) for k in _independent_extrinsics(rig)},
     }
+    if rectification is not None:
+        data["rectification"] = {"P_rect": _list(rectification.P_rect), "R_rect": _list(rectification.R_rect)}
     _dump_yaml(data, Path(path))
     return Path(path)
 

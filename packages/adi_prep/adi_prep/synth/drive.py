@@ -44,7 +44,7 @@ from adi_prep.readers.poses import write_poses_txt
 from adi_prep.readers.timestamps import write_timestamps
 from adi_prep.readers.velodyne import write_velodyne_bin
 from adi_prep.synth.camera import CameraModel, RenderConfig, render
-from adi_prep.synth.layout import LayoutConfig, make_layout
+from adi_prep.synth.layout import LayoutConfig, RoadLayout, make_layout
 from adi_prep.synth.lidar import LidarConfig, LidarScan, LidarSweep, column_times_ns, simulate_scan
 from adi_prep.synth.motion import MotionResult, simulate_motion
 from adi_prep.synth.motion_config import MotionConfig
@@ -191,6 +191,19 @@ def _layout_length(cfg: DriveConfig, motion_cfg: MotionConfig) -> float:
     return max(300.0, cfg.s_start + motion_cfg.speed.v_max * duration + 140.0)
 
 
+def _layout_and_motion(cfg: DriveConfig) -> tuple[RoadLayout, MotionConfig, MotionResult]:
+    """The drive's road layout, motion configuration and true motion (deterministic in the configuration)."""
+    motion_cfg = MotionConfig(s_start=cfg.s_start)
+    lc = LayoutConfig(length_m=_layout_length(cfg, motion_cfg), n_lanes=cfg.n_lanes)
+    layout = make_layout(lc, seed=cfg.seed)
+    return layout, motion_cfg, simulate_motion(layout, cfg.frames, cfg.seed, motion_cfg)
+
+
+def drive_motion(cfg: DriveConfig) -> MotionResult:
+    """The true motion and sensor records of the drive ``cfg`` describes (the same as synth_drive's)."""
+    return _layout_and_motion(cfg)[2]
+
+
 @dataclass
 class _World:
     """One drive's world: camera, T_imu<-velo, true motion and OXTS records, the scene and the LiDAR."""
@@ -208,10 +221,7 @@ def _build_world(date_dir: Path, cfg: DriveConfig) -> _World:
     write_calibration(date_dir, cfg)
     cam, T_velo_imu = camera_model(date_dir)
     T_imu_velo = np.linalg.inv(T_velo_imu)
-    motion_cfg = MotionConfig(s_start=cfg.s_start)
-    lc = LayoutConfig(length_m=_layout_length(cfg, motion_cfg), n_lanes=cfg.n_lanes)
-    layout = make_layout(lc, seed=cfg.seed)
-    motion = simulate_motion(layout, cfg.frames, cfg.seed, motion_cfg)
+    layout, motion_cfg, motion = _layout_and_motion(cfg)
     ego_xy = (motion.T_layout_world @ motion.T_world_imu_100hz)[:, :2, 3]
     scene_cfg = cfg.scene if cfg.marked == cfg.scene.marked else _with(cfg.scene, marked=cfg.marked)
     scene = build_scene(layout, cfg.seed, scene_cfg, ego_xy=ego_xy)
