@@ -200,7 +200,8 @@ def _relative_rms(T: np.ndarray, T_true: np.ndarray, lag: int) -> float:
 
 def test_rig_imu_gnss_smoother_beats_the_fixes(tmp_path):
     """From imu.csv (100 Hz) and gnss.csv (5 Hz, 0.3 / 0.3 / 0.6 m), the smoother's relative poses over 1 s at the
-    scans are better than the fixes' own displacements over 1 s (both against the truth)."""
+    scans are better than the forward filter's and the fixes' own displacements over 1 s (against the truth;
+    measured 0.05, 0.44 and 0.58 m: docs/own_data_rig.md)."""
     import pymap3d
     from adi_prep.sources.poses import scan_poses
 
@@ -223,7 +224,8 @@ def test_rig_imu_gnss_smoother_beats_the_fixes(tmp_path):
     # after the alignment (heading from ~20 m of GNSS track, at 3.4 s here; earlier scans are extrapolated)
     smoother_rms = _relative_rms(T[40:], T_true[40:], 10)
     assert fixes_rms > 0.3  # sqrt(2) x the fixes' 0.3-0.6 m errors
-    assert smoother_rms < fixes_rms / 3, (smoother_rms, fixes_rms)
+    filter_rms = _relative_rms(scan_poses(nav, t_scan, "filter", [], str(tmp_path))[0][40:], T_true[40:], 10)
+    assert smoother_rms < fixes_rms / 3 and smoother_rms < filter_rms / 3, (smoother_rms, filter_rms, fixes_rms)
 
 
 def test_tum_poses_are_interpolated_to_the_scans(tmp_path):
