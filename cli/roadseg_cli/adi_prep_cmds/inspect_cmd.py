@@ -83,8 +83,7 @@ def describe_path(path: Path, camera: int = 2) -> tuple[str, int]:
         is_raw_root,
         is_road_folder,
     )
-    from adi_prep.sources.registry import open_source
-    from adi_prep.sources.rig import is_rig_folder
+    from adi_prep.sources.registry import REGISTRY
 
     if not path.exists():
         raise click.ClickException(f"{path}: no such file or folder")
@@ -94,8 +93,9 @@ def describe_path(path: Path, camera: int = 2) -> tuple[str, int]:
             return text, len(problems)
         if path.is_file():
             return _describe_file(path), 0
-        if is_rig_folder(path):  # a source kind's own description (sources.registry)
-            text, problems = open_source(path, "rig").describe()
+        kinds = [k.name for k in REGISTRY.kinds().values() if k.name != "kitti" and k.detect(path)]
+        if len(kinds) == 1:  # a registered source kind (a rig folder ...): its own description
+            text, problems = REGISTRY.open(path, kinds[0]).describe()
             return text, len(problems)
         if is_raw_drive(path):
             drive = RawDrive(path, camera=camera)
