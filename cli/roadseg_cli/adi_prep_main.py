@@ -1,4 +1,4 @@
-"""The `adi-prep` command: preprocessing of KITTI (and synthetic KITTI) data into HDF5 caches."""
+"""The `adi-prep` command: preprocessing of KITTI, synthetic and users' own inputs into HDF5 caches."""
 
 from roadseg_cli.adi_prep_cmds import (
     align_check_cmd,
@@ -11,6 +11,7 @@ from roadseg_cli.adi_prep_cmds import (
     poses_cmd,
     poses_fleet_cmd,
     road_cmd,
+    source_cmd,
     synth_cmd,
 )
 from roadseg_cli.options import command_group
@@ -24,6 +25,8 @@ main = command_group(
         poses_fleet_cmd.poses_fleet,
         align_check_cmd.align_check,
         kitti_cmd.kitti,
+        source_cmd.cache,
+        source_cmd.sources,
         road_cmd.road,
         cityscapes_cmd.cityscapes,
         export_png_cmd.export_png,

@@ -69,6 +69,20 @@ def _describe_file(path: Path) -> str:
         raise click.ClickException(text if text.startswith(str(path)) else f"{path}: {text}") from None
 
 
+def _registered_source(path: Path):
+    """The source a registered kind opens ``path`` as (None when no kind accepts it)."""
+    from adi_prep.readers.errors import InputFormatError
+    from adi_prep.sources.registry import REGISTRY
+
+    try:
+        kind = REGISTRY.detect(path)
+    except InputFormatError as exc:
+        if "ambiguous" in exc.problem:
+            raise
+        return None
+    return kind.open(path, {})
+
+
 def describe_path(path: Path, camera: int = 2) -> tuple[str, int]:
     """(summary text, number of problems) for any supported path; unsupported paths raise click.ClickException."""
     from adi_prep.readers.errors import KittiFormatError
@@ -104,6 +118,10 @@ def describe_path(path: Path, camera: int = 2) -> tuple[str, int]:
             return describe_date_folder(path), 0
         if is_raw_root(path):
             return describe_raw_root(path), 0
+        source = _registered_source(path)
+        if source is not None:
+            text, problems = source.describe()
+            return text, len(problems)
     except KittiFormatError as exc:
         raise click.ClickException(str(exc)) from None
     raise click.ClickException(

@@ -38,7 +38,9 @@ def _imu_gnss_poses(rec: ImuGnss, t_scans_ns: np.ndarray, pose_source: str) -> t
         raise ValueError("pose source 'oxts' needs an INS solution; a raw IMU and GNSS give 'filter' or 'smoother'")
     t0 = int(min(rec.t_imu_ns[0], rec.t_fix_ns[0]))
     fixes, notes = fixes_from_ros(rec.t_fix_ns, rec.lat_deg, rec.lon_deg, rec.alt_m, rec.cov_enu, rec.status, t0)
-    run = run_gnss_ins(imu_from_ros(rec.t_imu_ns, rec.gyro, rec.accel, t0), fixes, GnssInsConfig(), rec.name)
+    x, y, z = (float(v) for v in rec.lever_arm_m)
+    cfg = GnssInsConfig(lever_arm_b=(x, -y, -z))  # the IMU's forward-left-up axes -> the filter's FRD body axes
+    run = run_gnss_ins(imu_from_ros(rec.t_imu_ns, rec.gyro, rec.accel, t0), fixes, cfg, rec.name)
     res = poses_from_run(run, (np.asarray(t_scans_ns, dtype=np.int64) - t0) / 1e9, pose_source, t0_ns=t0)
     return res.T_world_imu, notes + list(res.problems)
 
@@ -57,6 +59,11 @@ def scan_poses(
     # the records' problems first, then the scan times' ones they do not already hold, then the estimator's
     found = list(nav.problems) + [p for p in dict.fromkeys(scan_problems) if p not in nav.problems]
     if pose_source in nav.given:
+        g = nav.given[pose_source]
+        if len(g.T_world_imu) != len(g.t_ns):
+            raise InputFormatError(
+                where, f"{len(g.T_world_imu)} poses from source {pose_source!r} for {len(g.t_ns)} scans"
+            )
         T, problems = given_scan_poses(nav.given[pose_source], t_scans_ns), list(dict.fromkeys(scan_problems))
     elif pose_source in ESTIMATED and nav.ins is not None:
         ins = nav.ins

@@ -61,6 +61,7 @@ class ImuGnss:
     alt_m: np.ndarray  # (F,) ellipsoidal height
     cov_enu: np.ndarray  # (F, 3, 3) m^2, NaN where the receiver gives none
     status: np.ndarray  # (F,) int, < 0: no fix (NavSatStatus)
+    lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # IMU -> antenna in the IMU axes (x fwd, y left, z up)
     name: str = "IMU + GNSS"  # where the records come from, for the reports
 
 
