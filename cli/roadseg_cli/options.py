@@ -7,6 +7,7 @@ import math
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import AbstractContextManager, contextmanager
+from pathlib import Path
 
 import click
 from adi_prep.base.progress import Progress, ProgressBar, null_progress
@@ -137,6 +138,24 @@ def click_progress(prefix: str = "", width: int = 0) -> Progress:
 def choice_option(name: str, choices: Sequence[str], default: str, help: str) -> Callable:
     """A click option taking one of ``choices`` (its default shown in --help)."""
     return click.option(name, type=click.Choice(list(choices)), default=default, show_default=True, help=help)
+
+
+def drive_option(help: str, required: bool = True) -> Callable:
+    """The ``--drive`` option of the commands that read one raw drive folder (as ``drive_dir``)."""
+    return click.option(
+        "--drive",
+        "drive_dir",
+        required=required,
+        default=None,
+        type=click.Path(file_okay=False, path_type=Path),
+        help=help,
+    )
+
+
+def out_option(help: str, folder: bool = False) -> Callable:
+    """A required ``--out``: a file (``folder`` False) or a folder."""
+    kind = click.Path(file_okay=False, path_type=Path) if folder else click.Path(dir_okay=False, path_type=Path)
+    return click.option("--out", required=True, type=kind, help=help)
 
 
 def command_group(help: str, commands: Sequence[click.Command]) -> click.Group:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from roadseg_cli.options import check_output, output_locks, without_option_hint
+from roadseg_cli.options import check_output, drive_option, output_locks, without_option_hint
 
 
 def _parse_poses(values: tuple[str, ...]) -> list[tuple[str, Path]]:
@@ -39,13 +39,7 @@ def _frames(spec: str | None, n: int) -> list[int]:
 
 
 @click.command("align-check")
-@click.option(
-    "--drive",
-    "drive_dir",
-    required=True,
-    type=click.Path(file_okay=False, path_type=Path),
-    help="Raw drive folder with velodyne_points/ and oxts/ (the scans are the check).",
-)
+@drive_option("Raw drive folder with velodyne_points/ and oxts/ (the scans are the check).")
 @click.option(
     "--poses",
     "pose_files",

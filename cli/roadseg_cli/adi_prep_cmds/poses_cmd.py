@@ -8,17 +8,11 @@ from pathlib import Path
 import click
 from adi_prep.base.atomic import atomic_path
 
-from roadseg_cli.options import check_output, choice_option, output_locks
+from roadseg_cli.options import check_output, choice_option, drive_option, out_option, output_locks
 
 
 @click.command("poses")
-@click.option(
-    "--drive",
-    "drive_dir",
-    default=None,
-    type=click.Path(file_okay=False, path_type=Path),
-    help="Raw drive folder (<date>/<date>_drive_NNNN_sync); its _extract sibling is used when present.",
-)
+@drive_option("Raw drive folder (<date>/<date>_drive_NNNN_sync); its _extract sibling is used when present.", False)
 @click.option(
     "--bag",
     "bag_path",
@@ -43,12 +37,7 @@ from roadseg_cli.options import check_output, choice_option, output_locks
     show_default=True,
     help="Bag: poses per second.",
 )
-@click.option(
-    "--out",
-    required=True,
-    type=click.Path(dir_okay=False, path_type=Path),
-    help="Poses text file: one line per scan, row-major 3x4 T_world<-imu, world = ENU at the first scan.",
-)
+@out_option("Poses text file: one line per scan, row-major 3x4 T_world<-imu, world = ENU at the first scan.")
 @choice_option(
     "--source",
     ["oxts", "filter", "smoother"],

@@ -8,17 +8,12 @@ from pathlib import Path
 
 import click
 
-from roadseg_cli.options import check_output, choice_option, run_lock
+from roadseg_cli.options import check_output, choice_option, out_option, run_lock
 
 
 @click.command("poses-fleet")
 @click.argument("root", type=click.Path(exists=True, file_okay=False, path_type=Path))
-@click.option(
-    "--out",
-    required=True,
-    type=click.Path(file_okay=False, path_type=Path),
-    help="Folder for fleet.md / fleet.json / fleet.png (and noise_fit.json with --fit).",
-)
+@out_option("Folder for fleet.md / fleet.json / fleet.png (and noise_fit.json with --fit).", folder=True)
 @choice_option(
     "--filter-states",
     ["auto", "15", "both"],
