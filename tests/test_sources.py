@@ -260,3 +260,20 @@ def test_a_raw_imu_and_gnss_give_smoother_poses_at_the_scan_times():
     assert math.sqrt(np.mean((d_est - d_true) ** 2)) < 0.05
     with pytest.raises(ValueError, match="'oxts' needs an INS solution"):
         scan_poses(NavigationRecords(imu_gnss=rec), np.array([t0 + 8 * 10**9]), "oxts", [], "/bag")
+
+
+def test_poses_of_any_registered_input_match_the_drive_command(drive, tmp_path, npy_kind):
+    """`poses --input` on a KITTI drive gives `poses --drive`'s file; on the test's own kind, its given poses."""
+    from adi_prep.readers import read_poses_txt
+
+    r = CliRunner()
+    a = r.invoke(main, ["poses", "--drive", str(drive), "--out", str(tmp_path / "a.txt"), "--source", "oxts"])
+    b = r.invoke(main, ["poses", "--input", str(drive), "--out", str(tmp_path / "b.txt"), "--source", "oxts"])
+    assert a.exit_code == 0 and b.exit_code == 0, a.output + b.output
+    assert (tmp_path / "a.txt").read_bytes() == (tmp_path / "b.txt").read_bytes()
+    stamps = np.loadtxt(tmp_path / "b_times.txt", dtype=np.int64)
+    assert np.array_equal(stamps, [f.t_ns for f in KittiRawSource(drive).frames()])
+    folder = _as_npy_folder(drive, tmp_path / "npy")
+    c = r.invoke(main, ["poses", "--input", str(folder), "--out", str(tmp_path / "c.txt"), "--source", "smoother"])
+    assert c.exit_code != 0 and "no 'smoother' poses: the input has given" in c.output
+    assert "Traceback" not in c.output

@@ -21,6 +21,15 @@ from roadseg_cli.options import check_output, choice_option, drive_option, out_o
     help="Instead of --drive: a ROS 1 / ROS 2 / MCAP bag with an Imu and a NavSatFix topic (raw IMU + GNSS "
     "fixes: navigation.gnss_ins); poses every 1/--pose-rate s, their stamps in <out stem>_times.txt.",
 )
+@click.option(
+    "--input",
+    "input_path",
+    default=None,
+    type=click.Path(exists=True, path_type=Path),
+    help="Instead of --drive / --bag: any registered input (`adi-prep sources`); poses at its frames' scan times "
+    "from its navigation records, their stamps in <out stem>_times.txt.",
+)
+@click.option("--kind", default=None, help="--input: its source kind [default: detected from the path].")
 @click.option("--imu-topic", default=None, help="Bag: the Imu topic [default: the only one].")
 @click.option("--gnss-topic", default=None, help="Bag: the NavSatFix topic [default: the only one].")
 @click.option(
@@ -92,6 +101,8 @@ from roadseg_cli.options import check_output, choice_option, drive_option, out_o
 def poses(
     drive_dir: Path | None,
     bag_path: Path | None,
+    input_path: Path | None,
+    kind: str | None,
     imu_topic: str | None,
     gnss_topic: str | None,
     lever_arm: str,
@@ -110,8 +121,11 @@ def poses(
     from a bag's raw IMU and GNSS fixes, and write them as text."""
     import numpy as np
 
-    if (drive_dir is None) == (bag_path is None):
-        raise click.ClickException("give one of --drive and --bag")
+    if sum(p is not None for p in (drive_dir, bag_path, input_path)) != 1:
+        raise click.ClickException("give one of --drive, --bag and --input")
+    if input_path is not None:
+        _input_poses(input_path, kind, source, out)
+        return
     if bag_path is not None:
         if source == "oxts":
             raise click.ClickException("--source oxts needs a KITTI drive; a bag gives filter or smoother poses")
@@ -265,3 +279,33 @@ def _bag_poses(
         f"{len(p.T_world_imu)} poses ({source}, {rate:g} Hz) from {res.topics[0]} and {res.topics[1]} written to "
         f"{out} (stamps: {times_path}); {n_fix} fixes, mean NIS per dimension {res.nis_per_dimension:.2f}"
     )
+
+
+def _input_poses(path: Path, kind: str | None, source: str, out: Path) -> None:
+    """`poses --input`: a registered source's poses at its frames (sources.poses.scan_poses) and their stamps."""
+    import numpy as np
+    from adi_prep.navigation.ins_gnss import NavigationError
+    from adi_prep.readers.errors import InputFormatError
+    from adi_prep.readers.poses import write_poses_txt
+    from adi_prep.sources.poses import scan_poses
+    from adi_prep.sources.registry import open_source
+
+    if not out.parent.is_dir():
+        raise click.ClickException(f"{out.parent}: output folder does not exist")
+    times_path = out.with_name(f"{out.stem}_times.txt")
+    check_output(out)
+    check_output(times_path)
+    with output_locks(out, times_path):
+        try:
+            src = open_source(path, kind)
+            t = np.array([f.t_ns for f in src.frames()], dtype=np.int64)
+            T, problems = scan_poses(src.navigation(), t, source, src.problems(), src.location)
+        except (InputFormatError, NavigationError, ValueError) as exc:
+            raise click.ClickException(str(exc)) from None
+        with atomic_path(out) as tmp:
+            write_poses_txt(tmp, T)
+        with atomic_path(times_path) as tmp:
+            np.savetxt(tmp, t, fmt="%d")
+    for p in problems:
+        click.echo(f"warning: {p}", err=True)
+    click.echo(f"{len(T)} poses ({source}) of {src.kind} input {path} written to {out} (stamps: {times_path})")
