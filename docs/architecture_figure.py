@@ -37,9 +37,9 @@ def draw(out: Path) -> None:
     import matplotlib.pyplot as plt
     from matplotlib.patches import FancyBboxPatch
 
-    fig, ax = plt.subplots(figsize=(12, 7.2))
+    fig, ax = plt.subplots(figsize=(12, 8.2))
     ax.set_xlim(0, 12)
-    ax.set_ylim(0, 7.6)
+    ax.set_ylim(-0.6, 7.6)
     ax.axis("off")
 
     def box(x, y, w, h, title, text, colour):
@@ -52,9 +52,9 @@ def draw(out: Path) -> None:
 
     ax.text(0.2, 7.35, "adi_prep (numpy, scipy, filterpy, pymap3d, OpenCV, h5py)", fontsize=10, weight="bold")
     ax.text(6.8, 7.35, "roadseg_model (torch, h5py; never imports adi_prep)", fontsize=10, weight="bold")
-    h, w, y0 = 0.95, 4.4, 6.1
+    h, w, y0, step = 0.9, 4.4, 6.25, 1.02
     for i, name in enumerate(STAGES):
-        y = y0 - i * 1.12
+        y = y0 - i * step
         box(0.4, y, w, h, f"{i + 1}. {name}", WHAT[name], "#fde7c8" if name != "synth" else "#e8e8e8")
         if i:
             arrow(0.4 + w / 2, y + h + 0.14, 0.4 + w / 2, y + h + 0.02)
@@ -64,12 +64,12 @@ def draw(out: Path) -> None:
     for i, (name, text) in enumerate(MODEL):
         y = y0 - i * 0.96 + 0.1
         box(6.8, y, w, 0.78, name, text, "#d7e9f7")
-    y_cache, y_data = y0 - 4 * 1.12 + h / 2, y0 - 4 * 0.96 + 0.1 + 0.39
+    y_cache, y_data = y0 - STAGES.index("cache") * step + h / 2, y0 - 4 * 0.96 + 0.1 + 0.39
     arrow(0.4 + w + 0.05, y_cache, 6.75, y_data, colour="#1f77b4")
     ax.text(5.2, y_cache - 0.45, "HDF5 caches\n(the format in\ndocs/architecture.md)", fontsize=8, color="#1f77b4")
     ax.text(
         0.2,
-        0.15,
+        -0.45,
         "cli/roadseg_cli: the adi-prep and roadseg commands (thin click layers), demo, ablation, benchmarks/ — may "
         "import everything; only they (and tests) use synth and the _testing fixtures.",
         fontsize=8.5,
