@@ -465,3 +465,21 @@ def test_compiled_merge_has_the_bits_of_the_sorted_keys(kitti_scans):
         merge_projections([neg])
     with pytest.raises(ValueError, match="int32 u, v"):
         merge_projections([Projection(zero.u.astype(np.int64), zero.v, zero.xyz, zero.depth, zero.index, 375, 1242)])
+
+
+def test_deskew_takes_the_drivers_point_times_where_the_scan_has_them():
+    """With point times given (a PointCloud2 time field), each point moves by R(w dt) x + v dt of its own time,
+    whatever its azimuth (by hand: 10 m/s forward, 1 rad/s about z)."""
+    from adi_prep.geometry.deskew import ScanTwist, deskew_scan
+
+    scan = np.array([[5.0, 0.0, 0.0, 0.3], [1.0, 0.0, 0.0, 0.7]], dtype=np.float32)
+    out = deskew_scan(scan, ScanTwist(np.array([10.0, 0.0, 0.0]), np.zeros(3)), dt=np.array([-0.05, 0.02]))
+    np.testing.assert_allclose(out[:, 0], [4.5, 1.2], atol=1e-6)
+    assert np.array_equal(out[:, 3], scan[:, 3])
+    turned = deskew_scan(scan[1:], ScanTwist(np.zeros(3), np.array([0.0, 0.0, 1.0])), dt=np.array([0.1]))
+    np.testing.assert_allclose(turned[0, :3], [np.cos(0.1), np.sin(0.1), 0.0], atol=1e-6)
+    # both points straight ahead: from the azimuth they would get the same time and move alike
+    same = deskew_scan(scan, ScanTwist(np.array([10.0, 0.0, 0.0]), np.zeros(3)))
+    assert np.allclose(same[:, 0] - scan[:, 0], same[0, 0] - scan[0, 0])
+    with pytest.raises(ValueError, match="1 point times for 2 points"):
+        deskew_scan(scan, ScanTwist(np.zeros(3), np.zeros(3)), dt=np.array([0.0]))

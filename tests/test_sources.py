@@ -37,6 +37,9 @@ class NpyReader:
     def read_scan(self, key: str) -> np.ndarray:
         return np.load(key)
 
+    def read_point_times(self, key: str) -> np.ndarray | None:
+        return None
+
     def read_image(self, key: str) -> np.ndarray:
         return read_image(key)
 
@@ -264,7 +267,6 @@ def test_a_raw_imu_and_gnss_give_smoother_poses_at_the_scan_times():
 
 def test_poses_of_any_registered_input_match_the_drive_command(drive, tmp_path, npy_kind):
     """`poses --input` on a KITTI drive gives `poses --drive`'s file; on the test's own kind, its given poses."""
-    from adi_prep.readers import read_poses_txt
 
     r = CliRunner()
     a = r.invoke(main, ["poses", "--drive", str(drive), "--out", str(tmp_path / "a.txt"), "--source", "oxts"])

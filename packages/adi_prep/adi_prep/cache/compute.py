@@ -33,7 +33,8 @@ def _deskewed(pts: np.ndarray, key: str, job: FrameJob) -> np.ndarray:
     tw = job.twists.get(key) if job.twists else None
     if tw is None:
         return pts
-    return deskew_scan(pts, ScanTwist(np.asarray(tw[:3]), np.asarray(tw[3:])), job.scan_period_s)
+    dt = job.reader.read_point_times(key)  # the driver's own point times where the scan has them
+    return deskew_scan(pts, ScanTwist(np.asarray(tw[:3]), np.asarray(tw[3:])), job.scan_period_s, dt=dt)
 
 
 def _read_channel(

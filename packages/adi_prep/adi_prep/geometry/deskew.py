@@ -93,11 +93,21 @@ def scan_twists(T_world_imu: np.ndarray, t: np.ndarray, T_velo_imu: np.ndarray) 
 
 
 def deskew_scan(
-    scan: np.ndarray, twist: ScanTwist, period_s: float = KITTI_PERIOD_S, direction: int = -1
+    scan: np.ndarray,
+    twist: ScanTwist,
+    period_s: float = KITTI_PERIOD_S,
+    direction: int = -1,
+    dt: np.ndarray | None = None,
 ) -> np.ndarray:
-    """A scan (N, >=3) with x, y, z moved to its reference time; other columns (reflectance) kept, same dtype."""
+    """A scan (N, >=3) with x, y, z moved to its reference time; other columns (reflectance) kept, same dtype.
+
+    ``dt``: each point's time relative to the reference (s) where the driver recorded one (a PointCloud2 time
+    field); None: from the azimuth (point_time_offsets)."""
     scan = np.asarray(scan)
     out = scan.copy()
-    dt = point_time_offsets(scan, period_s, direction)
+    if dt is None:
+        dt = point_time_offsets(scan, period_s, direction)
+    elif len(dt) != len(scan):
+        raise ValueError(f"{len(dt)} point times for {len(scan)} points")
     out[:, :3] = deskew_points(scan[:, :3], dt, twist).astype(scan.dtype)
     return out

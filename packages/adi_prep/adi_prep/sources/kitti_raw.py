@@ -42,6 +42,10 @@ class KittiFiles:
         """The points of a velodyne .bin file."""
         return read_velodyne_bin(key)
 
+    def read_point_times(self, key: str) -> None:
+        """KITTI's .bin scans have no point times (deskew takes them from the azimuth)."""
+        return None
+
     def read_image(self, key: str) -> np.ndarray:
         """An image file as RGB."""
         return read_image(key)

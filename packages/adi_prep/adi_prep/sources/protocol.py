@@ -30,6 +30,11 @@ class FrameReader(Protocol):
         """(N, 4) float32 x, y, z (m, LiDAR frame) and intensity (0..1)."""
         ...
 
+    def read_point_times(self, key: str) -> np.ndarray | None:
+        """(N,) float64 each point's time relative to its frame's ``t_ns`` (s), where the scanner recorded one
+        (None: deskew takes it from the azimuth)."""
+        ...
+
     def read_image(self, key: str) -> np.ndarray:
         """(H, W, 3) uint8 RGB for the source's rectified pinhole camera (undistorted)."""
         ...
