@@ -279,3 +279,15 @@ def test_poses_of_any_registered_input_match_the_drive_command(drive, tmp_path, 
     c = r.invoke(main, ["poses", "--input", str(folder), "--out", str(tmp_path / "c.txt"), "--source", "smoother"])
     assert c.exit_code != 0 and "no 'smoother' poses: the input has given" in c.output
     assert "Traceback" not in c.output
+
+
+def test_poses_frames_keeps_a_range_of_the_poses(drive, tmp_path):
+    """`poses --frames 1:3` writes lines 1 and 2 of the whole file (the estimator runs over the whole input)."""
+    r = CliRunner()
+    whole, part = tmp_path / "w.txt", tmp_path / "p.txt"
+    for out, extra in ((whole, []), (part, ["--frames", "1:3"])):
+        res = r.invoke(main, ["poses", "--input", str(drive), "--out", str(out), "--source", "oxts", *extra])
+        assert res.exit_code == 0, res.output
+    assert part.read_text().splitlines() == whole.read_text().splitlines()[1:3]
+    bad = r.invoke(main, ["poses", "--input", str(drive), "--out", str(part), "--frames", "9:"])
+    assert bad.exit_code != 0 and "selects none of the 4 poses" in bad.output

@@ -11,6 +11,19 @@ from adi_prep.base.atomic import atomic_path
 from roadseg_cli.options import check_output, choice_option, drive_option, out_option, output_locks
 
 
+def _selected(frames: str | None, n: int) -> list[int]:
+    """The positions ``--frames A:B`` keeps of n poses (all for none; click errors for a bad or empty range)."""
+    from adi_prep.cache.source_run import parse_frames
+
+    try:
+        keep = list(parse_frames(frames, n))
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--frames") from None
+    if not keep:
+        raise click.BadParameter(f"{frames!r} selects none of the {n} poses", param_hint="--frames")
+    return keep
+
+
 @click.command("poses")
 @drive_option("Raw drive folder (<date>/<date>_drive_NNNN_sync); its _extract sibling is used when present.", False)
 @click.option(
@@ -98,6 +111,12 @@ from roadseg_cli.options import check_output, choice_option, drive_option, out_o
     default=None,
     help="Write report.md/.json and PNG plots comparing all three sources (vs ground truth if present).",
 )
+@click.option(
+    "--frames",
+    default=None,
+    metavar="A:B",
+    help="Write the poses of positions A..B-1 only (Python slice; the estimator still runs over the whole input).",
+)
 def poses(
     drive_dir: Path | None,
     bag_path: Path | None,
@@ -116,6 +135,7 @@ def poses(
     velocity: bool,
     cov_path: Path | None,
     report_dir: Path | None,
+    frames: str | None,
 ) -> None:
     """Estimate the IMU pose of every scan of a KITTI (or synthetic KITTI) raw drive, or poses at a fixed rate
     from a bag's raw IMU and GNSS fixes, and write them as text."""
@@ -124,12 +144,12 @@ def poses(
     if sum(p is not None for p in (drive_dir, bag_path, input_path)) != 1:
         raise click.ClickException("give one of --drive, --bag and --input")
     if input_path is not None:
-        _input_poses(input_path, kind, source, out)
+        _input_poses(input_path, kind, source, out, frames)
         return
     if bag_path is not None:
         if source == "oxts":
             raise click.ClickException("--source oxts needs a KITTI drive; a bag gives filter or smoother poses")
-        _bag_poses(bag_path, imu_topic, gnss_topic, lever_arm, pose_rate, source, out)
+        _bag_poses(bag_path, imu_topic, gnss_topic, lever_arm, pose_rate, source, out, frames)
         return
     assert drive_dir is not None
     from adi_prep.navigation.ins_gnss import NavConfig, NavigationError
@@ -144,10 +164,11 @@ def poses(
             drive, inp, results = _estimate(drive_dir, rate, timestamp_fallback, cfg, source, report_dir is not None)
             res = results[source]
             with atomic_path(out) as tmp:
-                write_poses_txt(tmp, res.T_world_imu)
+                keep = _selected(frames, len(res.T_world_imu))
+                write_poses_txt(tmp, res.T_world_imu[keep])
             if cov_path is not None:
                 with atomic_path(cov_path) as tmp:
-                    np.savetxt(tmp, res.cov.reshape(len(res.cov), 36), fmt="%.9g")
+                    np.savetxt(tmp, res.cov[keep].reshape(len(keep), 36), fmt="%.9g")
             if report_dir is not None:
                 inputs = (
                     f"{inp.rate} OXTS from {inp.source_name}, {len(inp.t_scans)} scans, "
@@ -239,7 +260,14 @@ def _alignment(report_dir: Path, drive, results: dict, title: str) -> None:
 
 
 def _bag_poses(
-    bag: Path, imu_topic: str | None, gnss_topic: str | None, lever_arm: str, rate: float, source: str, out: Path
+    bag: Path,
+    imu_topic: str | None,
+    gnss_topic: str | None,
+    lever_arm: str,
+    rate: float,
+    source: str,
+    out: Path,
+    frames: str | None,
 ) -> None:
     """`poses --bag`: the raw IMU + GNSS filter or smoother over a bag, poses and their stamps written."""
     import numpy as np
@@ -269,9 +297,10 @@ def _bag_poses(
             raise click.ClickException(str(exc)) from None
         p = res.poses
         with atomic_path(out) as tmp:
-            write_poses_txt(tmp, p.T_world_imu)
+            keep = _selected(frames, len(p.T_world_imu))
+            write_poses_txt(tmp, p.T_world_imu[keep])
         with atomic_path(times_path) as tmp:
-            np.savetxt(tmp, p.scan_times_ns, fmt="%d")
+            np.savetxt(tmp, p.scan_times_ns[keep], fmt="%d")
     for note in res.notes + res.run.problems:
         click.echo(f"note: {note}", err=True)
     n_fix = len(res.run.innovations)
@@ -281,7 +310,7 @@ def _bag_poses(
     )
 
 
-def _input_poses(path: Path, kind: str | None, source: str, out: Path) -> None:
+def _input_poses(path: Path, kind: str | None, source: str, out: Path, frames: str | None) -> None:
     """`poses --input`: a registered source's poses at its frames (sources.poses.scan_poses) and their stamps."""
     import numpy as np
     from adi_prep.navigation.ins_gnss import NavigationError
@@ -302,6 +331,8 @@ def _input_poses(path: Path, kind: str | None, source: str, out: Path) -> None:
             T, problems = scan_poses(src.navigation(), t, source, src.problems(), src.location)
         except (InputFormatError, NavigationError, ValueError) as exc:
             raise click.ClickException(str(exc)) from None
+        keep = _selected(frames, len(T))
+        T, t = T[keep], t[keep]
         with atomic_path(out) as tmp:
             write_poses_txt(tmp, T)
         with atomic_path(times_path) as tmp:
