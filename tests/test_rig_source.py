@@ -75,6 +75,21 @@ def test_pcd_and_ply_scans_carry_the_bin_numbers(world, tmp_path):
         assert np.array_equal(read_scan_file(tmp_path / f"s{suffix}"), pts)
 
 
+def test_point_times_come_from_a_time_field(world, tmp_path):
+    """A .pcd with a float 'time' field gives those times; a .bin scan has none."""
+    from pypcd4 import PointCloud
+
+    bin_scan = str(sorted((world["rig"] / "scans").iterdir())[0])
+    reader = open_source(world["rig"], "rig").reader()
+    assert reader.read_point_times(bin_scan) is None
+    pts = np.random.default_rng(0).random((50, 4)).astype(np.float32)
+    times = np.linspace(-0.05, 0.05, 50, dtype=np.float32)
+    cols = np.column_stack([pts, times])
+    PointCloud.from_points(cols, ("x", "y", "z", "intensity", "time"), (np.float32,) * 5).save(tmp_path / "1.pcd")
+    assert np.array_equal(reader.read_point_times(str(tmp_path / "1.pcd")), times.astype(np.float64))
+    assert np.array_equal(reader.read_scan(str(tmp_path / "1.pcd")), pts)
+
+
 def test_inspect_describes_the_rig_folder(world):
     code, out = _run("inspect", str(world["rig"]))
     assert code == 0, out
@@ -175,7 +190,7 @@ def _navigation_rig(root: Path, frames: int) -> tuple[np.ndarray, np.ndarray]:
     """A rig folder of the synthetic drive's navigation only (empty scan and image files at the scan stamps, the
     rig writer's imu.csv and gnss.csv); returns the scan stamps and the true T_world<-imu at them."""
     from adi_prep.synth.drive import DriveConfig, drive_motion
-    from adi_prep.synth.rig_writer import RigWriteConfig, _gnss_csv, _imu_csv
+    from adi_prep.synth.rig_writer import GNSS_LEVER_ARM_M, RigWriteConfig, _gnss_csv, _imu_csv
 
     motion = drive_motion(DriveConfig(frames=frames, seed=3))
     for sub in ("scans", "images"):
@@ -184,7 +199,7 @@ def _navigation_rig(root: Path, frames: int) -> tuple[np.ndarray, np.ndarray]:
         (root / "scans" / f"{t}.bin").touch()
         (root / "images" / f"{t}.png").touch()
     write_rig_yaml(CameraRig(8, 6, np.diag([5.0, 5.0, 1.0]), T_cam_lidar=np.eye(4), T_lidar_imu=np.eye(4)),
-                   root / "rig.yaml")  # fmt: skip
+                   root / "rig.yaml", gnss_lever_arm=GNSS_LEVER_ARM_M)  # fmt: skip
     imu, first = _imu_csv(motion)
     (root / "imu.csv").write_text(imu)
     (root / "gnss.csv").write_text(_gnss_csv(motion, first, RigWriteConfig(seed=3)))
@@ -201,7 +216,7 @@ def _relative_rms(T: np.ndarray, T_true: np.ndarray, lag: int) -> float:
 def test_rig_imu_gnss_smoother_beats_the_fixes(tmp_path):
     """From imu.csv (100 Hz) and gnss.csv (5 Hz, 0.3 / 0.3 / 0.6 m), the smoother's relative poses over 1 s at the
     scans are better than the forward filter's and the fixes' own displacements over 1 s (against the truth;
-    measured 0.05, 0.44 and 0.58 m: docs/own_data_rig.md)."""
+    measured 0.09, 0.39 and 0.58 m: docs/own_data_rig.md)."""
     import pymap3d
     from adi_prep.sources.poses import scan_poses
 
@@ -214,11 +229,15 @@ def test_rig_imu_gnss_smoother_beats_the_fixes(tmp_path):
     lat0, lon0, h0 = rec.lat_deg[0], rec.lon_deg[0], rec.alt_m[0]
     fix = np.stack(pymap3d.geodetic2enu(rec.lat_deg, rec.lon_deg, rec.alt_m, lat0, lon0, h0), -1)
     from adi_prep.synth.drive import DriveConfig, drive_motion
+    from adi_prep.synth.rig_writer import antenna_fixes
 
     m = drive_motion(DriveConfig(frames=150, seed=3))
     idx = np.searchsorted(m.times_100hz_ns, rec.t_fix_ns)
     lla = m.true_lla_100hz[idx]
-    truth = np.stack(pymap3d.geodetic2enu(lla[:, 0], lla[:, 1], lla[:, 2], lat0, lon0, h0), -1)
+    pos = np.stack([np.radians(lla[:, 0]), np.radians(lla[:, 1]), lla[:, 2]], -1)
+    x, y, z = rec.lever_arm_m
+    ant = antenna_fixes(pos, m.true_C_b_n_100hz[idx], np.array([x, -y, -z]), (0.0, 0.0, 0.0), np.random.default_rng())
+    truth = np.stack(pymap3d.geodetic2enu(np.degrees(ant[:, 0]), np.degrees(ant[:, 1]), ant[:, 2], lat0, lon0, h0), -1)
     e = fix - truth
     fixes_rms = float(np.sqrt(np.mean((e[5:] - e[:-5]) ** 2)))  # 5 fixes = 1 s
     # after the alignment (heading from ~20 m of GNSS track, at 3.4 s here; earlier scans are extrapolated)

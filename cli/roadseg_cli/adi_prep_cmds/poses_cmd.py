@@ -8,17 +8,24 @@ from pathlib import Path
 import click
 from adi_prep.base.atomic import atomic_path
 
-from roadseg_cli.options import check_output, choice_option, output_locks
+from roadseg_cli.options import check_output, choice_option, drive_option, out_option, output_locks
+
+
+def _selected(frames: str | None, n: int) -> list[int]:
+    """The positions ``--frames A:B`` keeps of n poses (all for none; click errors for a bad or empty range)."""
+    from adi_prep.cache.source_run import parse_frames
+
+    try:
+        keep = list(parse_frames(frames, n))
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--frames") from None
+    if not keep:
+        raise click.BadParameter(f"{frames!r} selects none of the {n} poses", param_hint="--frames")
+    return keep
 
 
 @click.command("poses")
-@click.option(
-    "--drive",
-    "drive_dir",
-    default=None,
-    type=click.Path(file_okay=False, path_type=Path),
-    help="Raw drive folder (<date>/<date>_drive_NNNN_sync); its _extract sibling is used when present.",
-)
+@drive_option("Raw drive folder (<date>/<date>_drive_NNNN_sync); its _extract sibling is used when present.", False)
 @click.option(
     "--bag",
     "bag_path",
@@ -27,6 +34,15 @@ from roadseg_cli.options import check_output, choice_option, output_locks
     help="Instead of --drive: a ROS 1 / ROS 2 / MCAP bag with an Imu and a NavSatFix topic (raw IMU + GNSS "
     "fixes: navigation.gnss_ins); poses every 1/--pose-rate s, their stamps in <out stem>_times.txt.",
 )
+@click.option(
+    "--input",
+    "input_path",
+    default=None,
+    type=click.Path(exists=True, path_type=Path),
+    help="Instead of --drive / --bag: any registered input (`adi-prep sources`); poses at its frames' scan times "
+    "from its navigation records, their stamps in <out stem>_times.txt.",
+)
+@click.option("--kind", default=None, help="--input: its source kind [default: detected from the path].")
 @click.option("--imu-topic", default=None, help="Bag: the Imu topic [default: the only one].")
 @click.option("--gnss-topic", default=None, help="Bag: the NavSatFix topic [default: the only one].")
 @click.option(
@@ -43,12 +59,7 @@ from roadseg_cli.options import check_output, choice_option, output_locks
     show_default=True,
     help="Bag: poses per second.",
 )
-@click.option(
-    "--out",
-    required=True,
-    type=click.Path(dir_okay=False, path_type=Path),
-    help="Poses text file: one line per scan, row-major 3x4 T_world<-imu, world = ENU at the first scan.",
-)
+@out_option("Poses text file: one line per scan, row-major 3x4 T_world<-imu, world = ENU at the first scan.")
 @choice_option(
     "--source",
     ["oxts", "filter", "smoother"],
@@ -100,9 +111,17 @@ from roadseg_cli.options import check_output, choice_option, output_locks
     default=None,
     help="Write report.md/.json and PNG plots comparing all three sources (vs ground truth if present).",
 )
+@click.option(
+    "--frames",
+    default=None,
+    metavar="A:B",
+    help="Write the poses of positions A..B-1 only (Python slice; the estimator still runs over the whole input).",
+)
 def poses(
     drive_dir: Path | None,
     bag_path: Path | None,
+    input_path: Path | None,
+    kind: str | None,
     imu_topic: str | None,
     gnss_topic: str | None,
     lever_arm: str,
@@ -116,17 +135,21 @@ def poses(
     velocity: bool,
     cov_path: Path | None,
     report_dir: Path | None,
+    frames: str | None,
 ) -> None:
     """Estimate the IMU pose of every scan of a KITTI (or synthetic KITTI) raw drive, or poses at a fixed rate
     from a bag's raw IMU and GNSS fixes, and write them as text."""
     import numpy as np
 
-    if (drive_dir is None) == (bag_path is None):
-        raise click.ClickException("give one of --drive and --bag")
+    if sum(p is not None for p in (drive_dir, bag_path, input_path)) != 1:
+        raise click.ClickException("give one of --drive, --bag and --input")
+    if input_path is not None:
+        _input_poses(input_path, kind, source, out, frames)
+        return
     if bag_path is not None:
         if source == "oxts":
             raise click.ClickException("--source oxts needs a KITTI drive; a bag gives filter or smoother poses")
-        _bag_poses(bag_path, imu_topic, gnss_topic, lever_arm, pose_rate, source, out)
+        _bag_poses(bag_path, imu_topic, gnss_topic, lever_arm, pose_rate, source, out, frames)
         return
     assert drive_dir is not None
     from adi_prep.navigation.ins_gnss import NavConfig, NavigationError
@@ -141,10 +164,11 @@ def poses(
             drive, inp, results = _estimate(drive_dir, rate, timestamp_fallback, cfg, source, report_dir is not None)
             res = results[source]
             with atomic_path(out) as tmp:
-                write_poses_txt(tmp, res.T_world_imu)
+                keep = _selected(frames, len(res.T_world_imu))
+                write_poses_txt(tmp, res.T_world_imu[keep])
             if cov_path is not None:
                 with atomic_path(cov_path) as tmp:
-                    np.savetxt(tmp, res.cov.reshape(len(res.cov), 36), fmt="%.9g")
+                    np.savetxt(tmp, res.cov[keep].reshape(len(keep), 36), fmt="%.9g")
             if report_dir is not None:
                 inputs = (
                     f"{inp.rate} OXTS from {inp.source_name}, {len(inp.t_scans)} scans, "
@@ -236,7 +260,14 @@ def _alignment(report_dir: Path, drive, results: dict, title: str) -> None:
 
 
 def _bag_poses(
-    bag: Path, imu_topic: str | None, gnss_topic: str | None, lever_arm: str, rate: float, source: str, out: Path
+    bag: Path,
+    imu_topic: str | None,
+    gnss_topic: str | None,
+    lever_arm: str,
+    rate: float,
+    source: str,
+    out: Path,
+    frames: str | None,
 ) -> None:
     """`poses --bag`: the raw IMU + GNSS filter or smoother over a bag, poses and their stamps written."""
     import numpy as np
@@ -266,9 +297,10 @@ def _bag_poses(
             raise click.ClickException(str(exc)) from None
         p = res.poses
         with atomic_path(out) as tmp:
-            write_poses_txt(tmp, p.T_world_imu)
+            keep = _selected(frames, len(p.T_world_imu))
+            write_poses_txt(tmp, p.T_world_imu[keep])
         with atomic_path(times_path) as tmp:
-            np.savetxt(tmp, p.scan_times_ns, fmt="%d")
+            np.savetxt(tmp, p.scan_times_ns[keep], fmt="%d")
     for note in res.notes + res.run.problems:
         click.echo(f"note: {note}", err=True)
     n_fix = len(res.run.innovations)
@@ -276,3 +308,35 @@ def _bag_poses(
         f"{len(p.T_world_imu)} poses ({source}, {rate:g} Hz) from {res.topics[0]} and {res.topics[1]} written to "
         f"{out} (stamps: {times_path}); {n_fix} fixes, mean NIS per dimension {res.nis_per_dimension:.2f}"
     )
+
+
+def _input_poses(path: Path, kind: str | None, source: str, out: Path, frames: str | None) -> None:
+    """`poses --input`: a registered source's poses at its frames (sources.poses.scan_poses) and their stamps."""
+    import numpy as np
+    from adi_prep.navigation.ins_gnss import NavigationError
+    from adi_prep.readers.errors import InputFormatError
+    from adi_prep.readers.poses import write_poses_txt
+    from adi_prep.sources.poses import scan_poses
+    from adi_prep.sources.registry import open_source
+
+    if not out.parent.is_dir():
+        raise click.ClickException(f"{out.parent}: output folder does not exist")
+    times_path = out.with_name(f"{out.stem}_times.txt")
+    check_output(out)
+    check_output(times_path)
+    with output_locks(out, times_path):
+        try:
+            src = open_source(path, kind)
+            t = np.array([f.t_ns for f in src.frames()], dtype=np.int64)
+            T, problems = scan_poses(src.navigation(), t, source, src.problems(), src.location)
+        except (InputFormatError, NavigationError, ValueError) as exc:
+            raise click.ClickException(str(exc)) from None
+        keep = _selected(frames, len(T))
+        T, t = T[keep], t[keep]
+        with atomic_path(out) as tmp:
+            write_poses_txt(tmp, T)
+        with atomic_path(times_path) as tmp:
+            np.savetxt(tmp, t, fmt="%d")
+    for p in problems:
+        click.echo(f"warning: {p}", err=True)
+    click.echo(f"{len(T)} poses ({source}) of {src.kind} input {path} written to {out} (stamps: {times_path})")

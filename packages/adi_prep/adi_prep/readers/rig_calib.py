@@ -274,8 +274,23 @@ def read_poses_frame(path: str | Path) -> str:
     return frame
 
 
-def write_rig_yaml(rig: CameraRig, path: str | Path, rectification: Rectification | None = None) -> Path:
-    """rig.yaml of a rig (the extrinsics it knows, and a rectification where given)."""
+def read_gnss_lever_arm(path: str | Path) -> tuple[float, float, float]:
+    """rig.yaml's ``gnss_lever_arm``: IMU -> GNSS antenna (m) in the IMU axes (x fwd, y left, z up); 0 if absent."""
+    path = Path(path)
+    value = _load_yaml(path).get("gnss_lever_arm")
+    if value is None:
+        return (0.0, 0.0, 0.0)
+    x, y, z = _matrix(value, (3,), "gnss_lever_arm", path)
+    return (float(x), float(y), float(z))
+
+
+def write_rig_yaml(
+    rig: CameraRig,
+    path: str | Path,
+    rectification: Rectification | None = None,
+    gnss_lever_arm: tuple[float, float, float] | None = None,
+) -> Path:
+    """rig.yaml of a rig (the extrinsics it knows; a rectification and the GNSS lever arm where given)."""
     data: dict[str, Any] = {
         "format": RIG_FORMAT,
         "camera": {
@@ -290,6 +305,8 @@ def write_rig_yaml(rig: CameraRig, path: str | Path, rectification: Rectificatio
     }
     if rectification is not None:
         data["rectification"] = {"P_rect": _list(rectification.P_rect), "R_rect": _list(rectification.R_rect)}
+    if gnss_lever_arm is not None:
+        data["gnss_lever_arm"] = [float(v) for v in gnss_lever_arm]
     _dump_yaml(data, Path(path))
     return Path(path)
 

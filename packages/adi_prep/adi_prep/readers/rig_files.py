@@ -77,31 +77,40 @@ def _xyzi(fields: dict[str, np.ndarray], path: Path) -> np.ndarray:
     return out
 
 
-def _read_pcd(path: Path) -> np.ndarray:
-    """A PCL .pcd file (any encoding) through pypcd4."""
-    from pypcd4 import PointCloud
+def _fields(path: Path) -> dict[str, np.ndarray]:
+    """The named per-point columns of a .pcd or .ply file."""
+    if path.suffix.lower() == ".pcd":
+        from pypcd4 import PointCloud
 
-    try:
-        pc = PointCloud.from_path(path)
-        fields = {name: pc.numpy((name,))[:, 0] for name in pc.fields}
-    except Exception as exc:  # pypcd4 raises assorted types (ValueError, pydantic's, struct errors) on bad files
-        raise InputFormatError(path, f"not a readable PCD file ({type(exc).__name__}: {exc})") from None
-    return _xyzi(fields, path)
-
-
-def _read_ply(path: Path) -> np.ndarray:
-    """The 'vertex' element of a .ply file through plyfile."""
+        try:
+            pc = PointCloud.from_path(path)
+            return {name: pc.numpy((name,))[:, 0] for name in pc.fields}
+        except Exception as exc:  # pypcd4 raises assorted types (ValueError, pydantic's, struct errors) on bad files
+            raise InputFormatError(path, f"not a readable PCD file ({type(exc).__name__}: {exc})") from None
     from plyfile import PlyData
 
     try:
-        ply = PlyData.read(str(path))
-        vertex = ply["vertex"]
-        fields = {p.name: np.asarray(vertex[p.name]) for p in vertex.properties}
+        vertex = PlyData.read(str(path))["vertex"]
+        return {p.name: np.asarray(vertex[p.name]) for p in vertex.properties}
     except KeyError:
         raise InputFormatError(path, "the PLY file has no 'vertex' element") from None
     except Exception as exc:  # plyfile raises PlyParseError, ValueError, struct errors on bad files
         raise InputFormatError(path, f"not a readable PLY file ({type(exc).__name__}: {exc})") from None
-    return _xyzi(fields, path)
+
+
+def read_point_time_field(path: str | Path) -> np.ndarray | None:
+    """(N,) float64 of a .pcd / .ply scan's ``time`` field (s relative to the scan's stamp); None for a .bin scan
+    or a cloud without one."""
+    path = Path(path)
+    if path.suffix.lower() not in (".pcd", ".ply"):
+        return None
+    t = _fields(path).get("time")
+    if t is None:
+        return None
+    t = np.asarray(t, dtype=np.float64)
+    if not np.isfinite(t).all():
+        raise InputFormatError(path, "non-finite per-point time")
+    return t
 
 
 def read_scan_file(path: str | Path) -> np.ndarray:
@@ -112,10 +121,8 @@ def read_scan_file(path: str | Path) -> np.ndarray:
         return read_velodyne_bin(path)
     if not path.is_file():
         raise KittiMissingError(path, "scan not found")
-    if suffix == ".pcd":
-        return _read_pcd(path)
-    if suffix == ".ply":
-        return _read_ply(path)
+    if suffix in (".pcd", ".ply"):
+        return _xyzi(_fields(path), path)
     raise InputFormatError(path, f"scan suffix {suffix!r} is not one of {SCAN_SUFFIXES}")
 
 

@@ -28,12 +28,20 @@ import numpy as np
 from adi_prep.adi.targets import label_from_road_mask
 from adi_prep.readers.errors import InputFormatError, KittiMissingError
 from adi_prep.readers.images import png_size, read_image
-from adi_prep.readers.rig_calib import CameraRig, Rectification, read_poses_frame, read_rectification, read_rig_yaml
+from adi_prep.readers.rig_calib import (
+    CameraRig,
+    Rectification,
+    read_gnss_lever_arm,
+    read_poses_frame,
+    read_rectification,
+    read_rig_yaml,
+)
 from adi_prep.readers.rig_files import (
     IMAGE_SUFFIXES,
     SCAN_SUFFIXES,
     read_gnss_csv,
     read_imu_csv,
+    read_point_time_field,
     read_rig_poses,
     read_scan_file,
     stamped_files,
@@ -61,6 +69,10 @@ class RigFiles:
     def read_scan(self, key: str) -> np.ndarray:
         """The points of a .bin, .pcd or .ply scan."""
         return read_scan_file(key)
+
+    def read_point_times(self, key: str) -> np.ndarray | None:
+        """A .pcd / .ply scan's per-point ``time`` field (s from the scan's stamp); None for .bin or without it."""
+        return read_point_time_field(key)
 
     def _check_size(self, key: str, shape: tuple[int, ...], what: str) -> None:
         if tuple(shape[:2]) != (self.height, self.width):
@@ -215,7 +227,8 @@ class RigSource:
         t_imu, gyro, accel = read_imu_csv(self.root / "imu.csv")
         g = read_gnss_csv(self.root / "gnss.csv")
         return ImuGnss(t_imu, gyro, accel, g["t_ns"], g["lat_deg"], g["lon_deg"], g["alt_m"], g["cov_enu"],
-                       g["status"], f"{self.root}: imu.csv + gnss.csv")  # fmt: skip
+                       g["status"], lever_arm_m=read_gnss_lever_arm(self.root / RIG_YAML),
+                       name=f"{self.root}: imu.csv + gnss.csv")  # fmt: skip
 
     def navigation(self) -> NavigationRecords:
         """poses.txt as the 'given' poses, imu.csv + gnss.csv as a raw IMU and GNSS receiver (each optional)."""

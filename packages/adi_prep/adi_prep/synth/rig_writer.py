@@ -1,7 +1,7 @@
 """The synthetic drive as a rig folder (sources.rig, docs/own_data_rig.md): the same scans, images and road masks as
 its KITTI raw drive, rig.yaml with KITTI's rectification (so the projection keeps KITTI's exact numbers), the true
 poses (poses.txt, full precision), and a raw 100 Hz IMU (the drive's OXTS accelerations and angular rates, the
-motion's IMU grade) with GNSS fixes of the IMU's position (imu.csv, gnss.csv).
+motion's IMU grade) with GNSS fixes of an antenna on a lever arm (imu.csv, gnss.csv; rig.yaml's gnss_lever_arm).
 
 Scans are written as .bin (copied), .pcd or .ply (binary float32: the same numbers); file names are the stamps
 of the KITTI drive's velodyne_points and image_02 timestamps.txt.
@@ -27,6 +27,8 @@ from adi_prep.synth.motion import MotionResult
 #: the synthetic receiver: fix rate (Hz) and independent north / east / up errors (m), as the bench gnss section
 GNSS_RATE_HZ = 5.0
 GNSS_SIGMA_NEU = (0.3, 0.3, 0.6)
+#: the antenna 0.4 m ahead of and 1.2 m above the IMU (the bench gnss section's lever arm)
+GNSS_LEVER_ARM_M = (0.4, 0.0, 1.2)
 
 
 @dataclass(frozen=True)
@@ -36,6 +38,7 @@ class RigWriteConfig:
     scan_format: str = ".bin"
     gnss_rate_hz: float = GNSS_RATE_HZ
     gnss_sigma_neu: tuple[float, float, float] = GNSS_SIGMA_NEU
+    gnss_lever_arm_m: tuple[float, float, float] = GNSS_LEVER_ARM_M  # IMU -> antenna, IMU axes (x fwd, y left, z up)
     seed: int = 0
 
 
@@ -65,13 +68,15 @@ def _imu_csv(motion: MotionResult) -> tuple[str, np.ndarray]:
 
 
 def _gnss_csv(motion: MotionResult, first: np.ndarray, cfg: RigWriteConfig) -> str:
-    """gnss.csv: fixes of the IMU's position every 1/gnss_rate_hz s with the configured errors and variances."""
+    """gnss.csv: fixes of the antenna every 1/gnss_rate_hz s with the configured errors and variances."""
     step = max(int(round(100.0 / cfg.gnss_rate_hz)), 1)
     idx = first[np.arange(step, len(first), step)]
     lla = motion.true_lla_100hz[idx]
     pos = np.stack([np.radians(lla[:, 0]), np.radians(lla[:, 1]), lla[:, 2]], -1)
     rng = np.random.default_rng([cfg.seed, 17])
-    fix = antenna_fixes(pos, motion.true_C_b_n_100hz[idx], np.zeros(3), cfg.gnss_sigma_neu, rng)
+    x, y, z = cfg.gnss_lever_arm_m
+    lever_frd = np.array([x, -y, -z])  # forward-left-up -> the navigation body's forward-right-down
+    fix = antenna_fixes(pos, motion.true_C_b_n_100hz[idx], lever_frd, cfg.gnss_sigma_neu, rng)
     var_n, var_e, var_u = (s * s for s in cfg.gnss_sigma_neu)
     rows = [
         f"{int(t)},{float(np.degrees(f[0]))!r},{float(np.degrees(f[1]))!r},{float(f[2])!r},{var_e!r},{var_n!r},{var_u!r},0"
@@ -80,7 +85,7 @@ def _gnss_csv(motion: MotionResult, first: np.ndarray, cfg: RigWriteConfig) -> s
     return "t_ns,lat_deg,lon_deg,alt_m,var_e,var_n,var_u,status\n" + "\n".join(rows) + "\n"
 
 
-def _rig_yaml(drive: RawDrive, path: Path) -> None:
+def _rig_yaml(drive: RawDrive, path: Path, lever_arm_m: tuple[float, float, float]) -> None:
     """rig.yaml of camera 2: K = P_rect_02[:, :3], KITTI's rectification, T_cam_lidar = T_cam0<-velo
     (unrectified), T_lidar_imu = T_velo<-imu (reference.md §1)."""
     c = drive.calib
@@ -88,7 +93,7 @@ def _rig_yaml(drive: RawDrive, path: Path) -> None:
     P = np.asarray(c.P_rect_20, dtype=float)
     rig = CameraRig(w, h, P[:, :3].copy(), T_cam_lidar=c.T_cam0_velo_unrect, T_lidar_imu=c.T_velo_imu,
                     name="kitti_cam2")  # fmt: skip
-    write_rig_yaml(rig, path, Rectification(P, np.asarray(c.R_rect_00, dtype=float)[:3, :3]))
+    write_rig_yaml(rig, path, Rectification(P, np.asarray(c.R_rect_00, dtype=float)[:3, :3]), lever_arm_m)
 
 
 def _copy_frames(drive: RawDrive, out: Path, scan_format: str) -> None:
@@ -120,7 +125,7 @@ def write_rig_folder(sync_dir: str | Path, out: str | Path, motion: MotionResult
     if partial.exists():
         shutil.rmtree(partial)
     partial.mkdir(parents=True)
-    _rig_yaml(drive, partial / "rig.yaml")
+    _rig_yaml(drive, partial / "rig.yaml", cfg.gnss_lever_arm_m)
     _copy_frames(drive, partial, cfg.scan_format)
     gt = drive.path / "groundtruth" / "poses_imu.txt"
     if gt.is_file():
