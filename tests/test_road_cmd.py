@@ -19,7 +19,6 @@ from adi_prep._testing.fakedrive import (
 )
 from adi_prep.base.png import write_png
 from adi_prep.cache.reader import read_frame
-from adi_prep.cache.road_split import split_road_frames
 from adi_prep.geometry import velo_to_image_matrix
 from adi_prep.readers import (
     RawDrive,
@@ -30,6 +29,7 @@ from adi_prep.readers import (
     write_road_mapping,
     write_velodyne_bin,
 )
+from adi_prep.sources.kitti_road import split_road_frames
 from click.testing import CliRunner
 from oracles.adi import standard_adi
 from roadseg_cli.adi_prep_main import main
@@ -50,7 +50,7 @@ def test_real_samples_labels_and_calibration(road_sample_root, tmp_path):
     out = tmp_path / "t.h5"
     res = run("road", "--road-root", road_sample_root, "--out", out, "--split", "train", "--allow-missing-scans")
     assert res.exit_code == 0, res.output
-    assert "no LiDAR scan" in res.output
+    assert "no velodyne scan" in res.output
     with h5py.File(out, "r") as f:
         assert [x.decode() for x in f["frame_ids"][()]] == ["um_000000"]
         assert [x.decode() for x in f["categories"][()]] == ["um"]

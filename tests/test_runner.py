@@ -18,6 +18,7 @@ from adi_prep.cache.writer import CacheSpec, CacheWriter, FrameRecord
 from adi_prep.readers import KittiFormatError
 from adi_prep.readers.calib import RawCalib, RoadCalib
 from adi_prep.sources.kitti_raw import KittiRawSource
+from adi_prep.sources.kitti_road import road_camera
 
 H, W = 4, 6
 NAMES = ["a", "b", "c", "d", "e"]
@@ -170,7 +171,7 @@ def test_frame_calib_from_road_calibration_pads_to_4x4():
         Tr_imu_to_velo=_rt([-0.8, 0.3, 0.9])[:3],
         Tr_cam_to_road=_rt([0.0, -1.6, 0.3])[:3],
     )
-    fc = FrameCalib.from_road(c)
+    fc = FrameCalib.from_camera(road_camera(c))
     R4 = np.eye(4)
     R4[:3, :3] = Rr
     np.testing.assert_array_equal(fc.P2, P2)

@@ -64,8 +64,11 @@ class AblationConfig:
 
 def prepare_data(out: Path, cfg: AblationConfig, log: Callable[[str], None]) -> dict[str, dict[str, Path]]:
     """Synthesise the road set (once) and build train/val caches for every ADI mode the rows need."""
+    from functools import partial
+
+    from adi_prep.cache.frame_set import run_frame_set
     from adi_prep.cache.jobs import PrepConfig
-    from adi_prep.cache.road_split import RoadSource, run_road
+    from adi_prep.sources.kitti_road import RoadInput, open_road_split
     from adi_prep.synth.road_set import RoadSetConfig, synth_road_set
 
     data = out / "data"
@@ -87,8 +90,10 @@ def prepare_data(out: Path, cfg: AblationConfig, log: Callable[[str], None]) -> 
             path.parent.mkdir(parents=True, exist_ok=True)
             if not path.is_file():
                 log(f"building {path.name} ({mode} ADI, poses: {cfg.pose_source})")
-                road = RoadSource(road_root, split, raw_root=data, mapping=mapping)
-                run_road(road, path, PrepConfig(adi_mode=mode, pose_source=cfg.pose_source))
+                road = RoadInput(road_root, split, raw_root=data, mapping=mapping)
+                run_frame_set(
+                    partial(open_road_split, road), path, PrepConfig(adi_mode=mode, pose_source=cfg.pose_source)
+                )
             caches[mode][split] = path
     return caches
 

@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Any
 
 import click
-from adi_prep.cache.jobs import ROAD_SPLITS
+from adi_prep.sources.kitti_road import ROAD_SPLITS
 
 from roadseg_cli.adi_prep_cmds.kitti_cmd import adi_options, cache_job, run_and_report
 from roadseg_cli.options import check_output
@@ -64,7 +64,10 @@ def road(
     error for the train and val splits.  Images of different sizes are stored top-left in arrays of the largest
     size (image_size holds each frame's own).
     """
-    from adi_prep.cache.road_split import RoadSource, run_road
+    from functools import partial
+
+    from adi_prep.cache.frame_set import run_frame_set
+    from adi_prep.sources.kitti_road import RoadInput, open_road_split
 
     if (raw_root is None) != (mapping is None):
         raise click.UsageError("--raw-root and --mapping go together")
@@ -73,7 +76,7 @@ def road(
 
     asked = click.get_current_context().get_parameter_source("adi_mode") == ParameterSource.COMMANDLINE
     config, options = cache_job(cache_opts, f"{split} ")
-    source = RoadSource(
+    road = RoadInput(
         road_root,
         split,
         raw_root=raw_root,
@@ -81,4 +84,4 @@ def road(
         allow_missing_scans=allow_missing_scans,
         require_mapped=asked and config.adi_mode == "temporal" and mapping is not None,
     )
-    run_and_report(run_road, out, road=source, config=config, options=options)
+    run_and_report(run_frame_set, out, open_set=partial(open_road_split, road), config=config, options=options)

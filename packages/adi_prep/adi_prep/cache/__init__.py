@@ -10,11 +10,11 @@ Missing and corrupt scans: by default the first unreadable scan stops the run wi
 ``skip_bad``: a frame whose own scan (or image) cannot be read is reported and left out; an unreadable earlier
 scan t-k is replaced by the nearest readable scan after it (the start-of-drive rule).
 
-Modules: ``writer`` (CacheWriter, FrameRecord, CacheError: the resumable writer), ``lock``, ``reader``
-(read_frame, cache_params, cache_length), ``inspect`` (describe_cache, for `adi-prep inspect`), ``export``
-(false-colour PNGs), ``jobs`` (PrepConfig, FrameCalib, FrameJob, RunSummary, parse_shard), ``compute``
-(compute_frame, JobCompute), ``runner`` (the write loop of every cache command and the one process pool:
-run_frames, fill_cache, computed), ``source_run`` (run_source: any adi_prep.sources input -> a cache),
-``road_split`` (run_road, the split rule), ``cityscapes``, ``allocator``, ``chunk_codec``.  Import names from
-the module that defines them.
+Modules: ``writer`` (CacheWriter, FrameRecord, CacheError: the resumable writer), ``lock``, ``reader`` (read_frame,
+cache_params, cache_length), ``inspect`` (describe_cache, for `adi-prep inspect`), ``export`` (false-colour PNGs),
+``jobs`` (PrepConfig, FrameCalib, FrameJob, RunSummary, parse_shard), ``compute`` (compute_frame, JobCompute),
+``runner`` (the write loop of every cache command and the one process pool: run_frames, fill_cache, computed),
+``source_run`` (run_source: any adi_prep.sources input -> a cache), ``frame_set`` (run_frame_set: a set of
+independent frames, e.g. a road benchmark split -> a cache), ``cityscapes``, ``allocator``, ``chunk_codec``. Import
+names from the module that defines them.
 """

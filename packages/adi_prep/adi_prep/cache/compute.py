@@ -75,10 +75,10 @@ def _read_scans(
     elif not job.allow_missing_scans:
         raise InputFormatError(
             job.missing_scan or job.source,
-            "LiDAR scan not found (pass --allow-missing-scans to write the frame with empty LiDAR channels)",
+            "velodyne scan not found (pass --allow-missing-scans to write the frame with empty LiDAR channels)",
         )
     else:
-        notes.append(f"{job.frame_id}: no LiDAR scan; LiDAR channels left empty")
+        notes.append(f"{job.frame_id}: no velodyne scan; LiDAR channels left empty")
     if scan_cache is not None:
         used = {key for _, _, key in scans}
         for key in [k for k in scan_cache if k not in used]:

@@ -17,7 +17,6 @@ from adi_prep.adi.targets import (
 )
 from adi_prep.base.progress import Progress
 from adi_prep.cache.writer import CacheError
-from adi_prep.readers.calib import RoadCalib
 from adi_prep.readers.scan_times import TIMESTAMP_FALLBACKS
 from adi_prep.sources.protocol import FrameReader
 from adi_prep.sources.record import CameraRecord
@@ -25,9 +24,6 @@ from adi_prep.sources.record import CameraRecord
 #: smoother / filter: the INS/GNSS filter (RTS-smoothed or forward); oxts: an INS solution itself; groundtruth:
 #: the synthetic world's true poses; given: poses the input carries (a rig's poses.txt, a bag's odometry)
 POSE_SOURCES = ("smoother", "filter", "oxts", "groundtruth", "given")
-ROAD_SPLITS = ("train", "val", "test")
-TRAIN_MAX_INDEX = 67  # public 3MT code: indices 000000-000067 of each category train, the rest validate
-TRAIN_FRACTION = 0.7  # categories without indices above 67 (small synthetic sets): the first 70 % train
 LAGS = (1, 2)
 
 
@@ -126,18 +122,13 @@ class FrameCalib:
 
     @classmethod
     def from_camera(cls, c: CameraRecord) -> FrameCalib:
-        """A source's camera record (no road plane)."""
-        return cls(P2=c.P_rect, R0_rect=c.R_rect, Tr_velo_to_cam=c.T_cam_lidar, T_velo_imu=c.T_lidar_imu)
-
-    @classmethod
-    def from_road(cls, c: RoadCalib) -> FrameCalib:
-        """A road benchmark frame's calibration (3x4 matrices padded to 4x4)."""
+        """A source's camera record."""
         return cls(
-            P2=c.P2,
-            R0_rect=c.R0_rect_4x4,
-            Tr_velo_to_cam=c.Tr_velo_to_cam_4x4,
-            Tr_cam_to_road=c.Tr_cam_to_road_4x4,
-            T_velo_imu=c.Tr_imu_to_velo_4x4,
+            P2=c.P_rect,
+            R0_rect=c.R_rect,
+            Tr_velo_to_cam=c.T_cam_lidar,
+            Tr_cam_to_road=c.T_road_cam,
+            T_velo_imu=c.T_lidar_imu,
         )
 
 

@@ -10,8 +10,12 @@ distortion undistorts its images before giving them, and says so in ``distortion
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from adi_prep.sources.protocol import FrameReader, Source
 
 
 @dataclass(frozen=True)
@@ -26,6 +30,7 @@ class CameraRecord:
     K: np.ndarray | None = None  # (3, 3) intrinsics of the raw (distorted) images, when they differ from P_rect
     distortion_model: str = "none"  # of the raw images: 'none', 'plumb_bob' (OpenCV k1 k2 p1 p2 k3), 'equidistant'
     distortion: tuple[float, ...] = ()  # the model's coefficients (the images given are already undistorted)
+    T_road_cam: np.ndarray | None = None  # (4, 4) road plane <- rectified camera (KITTI road's Tr_cam_to_road; BEV)
 
 
 @dataclass(frozen=True)
@@ -84,3 +89,55 @@ class NavigationRecords:
     ins: InsSolution | None = None
     imu_gnss: ImuGnss | None = None
     problems: list[str] = field(default_factory=list)  # found while reading them
+
+
+@dataclass(frozen=True)
+class SequenceContext:
+    """Where a frame of a set was taken in a sequence: its earlier scans come from there (temporal ADI)."""
+
+    source: Source  # the sequence's source
+    frames: list[FrameRef]  # the sequence's frames
+    poses: np.ndarray  # (N, 4, 4) T_world<-imu of the sequence's frames
+    position: int  # the frame's position in the sequence
+
+
+@dataclass(frozen=True)
+class SetFrame:
+    """One frame of a set of independent frames (a benchmark split): its own camera, its scan (or none) and,
+    where known, the sequence it was taken from."""
+
+    slot: int  # its row in the cache
+    ref: FrameRef
+    camera: CameraRecord
+    category: str = ""
+    context: SequenceContext | None = None  # None: its own scan only (standard ADI)
+    scan_hint: str = ""  # where its scan was looked for (the error of a frame without one)
+
+
+@dataclass(frozen=True)
+class FrameSetRun:
+    """What reading a set depends on: the ADI mode, the poses of the sequences, bad frames, the shard."""
+
+    adi_mode: str = "temporal"
+    pose_source: str = "smoother"
+    timestamp_fallback: str = "none"
+    skip_bad: bool = False  # a frame that cannot be read is left out and reported instead of an error
+    shard: tuple[int, int] = (0, 1)  # (I, N): every N-th frame of the set from the I-th
+
+
+@dataclass
+class FrameSet:
+    """A set of independent frames as the cache runner takes it: every row's name and category (rows left out
+    while reading stay empty), the frames that can be computed, their reader and what the cache records."""
+
+    location: str
+    names: list[str]
+    categories: list[str]
+    frames: list[SetFrame]
+    reader: FrameReader  # the reader of the frames
+    image_size: tuple[int, int]  # (H, W) of the cache: the largest image of the set
+    params: dict  # the cache's params beyond the preprocessing's own, in order
+    attrs: dict  # root attributes: where the frames came from
+    allow_missing_scans: bool = False  # a frame without a scan is written with empty LiDAR channels
+    problems: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
