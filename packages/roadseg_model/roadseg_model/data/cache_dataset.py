@@ -42,10 +42,11 @@ import numpy as np
 import torch
 from adi_prep import cache_format as fmt
 from adi_prep.base.hdf5 import as_str
-from input_guard import UntrustedInputError, validate_cache
 from torch.utils.data import Dataset
 
 from roadseg_model.data.batch import BatchSpec, prepare_batch
+from roadseg_model.data.cache_file import DataError, open_cache
+from roadseg_model.data.decoded import array_specs, check_decoded, native_rows, open_arrays, source_stamp
 from roadseg_model.fusion import InputMode
 
 #: a raw item's arrays are named as the cache's per-frame datasets they are read from (cache_format)
@@ -53,10 +54,6 @@ LIDAR_KEYS = (fmt.ADI, fmt.ADI_VALID)
 #: the targets' raw keys, in reading order (normals before normals_valid: a missing mask is derived from them)
 TARGET_KEYS = (fmt.LABEL, fmt.DEPTH, fmt.NORMALS, fmt.NORMALS_VALID)
 MODALITIES: tuple[InputMode, ...] = get_args(InputMode)
-
-
-class DataError(ValueError):
-    """A cache that cannot be read as documented; the message starts with the file path."""
 
 
 @dataclass(frozen=True)
@@ -102,24 +99,6 @@ def _check_cache(path: Path, f: h5py.File, need: Sequence[str], allow_incomplete
     return np.nonzero(written)[0]
 
 
-def _open_cache(path: str | Path) -> h5py.File:
-    """h5py.File(path, 'r') validated (input_guard), a truncated, non-HDF5 or refused file being a DataError that
-    names it."""
-    try:
-        f = h5py.File(path, "r")
-    except OSError as exc:
-        raise DataError(f"{path}: not a readable HDF5 cache (truncated or damaged?): {exc}") from None
-    try:
-        validate_cache(f, path)
-    except UntrustedInputError as exc:
-        f.close()
-        raise DataError(str(exc)) from None
-    except (OSError, KeyError) as exc:
-        f.close()
-        raise DataError(f"{path}: damaged cache metadata ({exc})") from None
-    return f
-
-
 def compute_adi_norm(paths: Sequence[str | Path], max_frames: int = 64) -> AdiNorm:
     """Per-channel mean/std of the ADI over valid pixels of up to ``max_frames`` evenly spaced frames."""
     s1 = np.zeros(3)
@@ -127,7 +106,7 @@ def compute_adi_norm(paths: Sequence[str | Path], max_frames: int = 64) -> AdiNo
     n = np.zeros(3)
     frames = []
     for p in paths:
-        with _open_cache(p) as f:
+        with open_cache(p) as f:
             if fmt.ADI not in f or fmt.ADI_VALID not in f:
                 raise DataError(f"{p}: dataset 'adi' or 'adi_valid' is missing")
             frames += [(p, i) for i in range(f[fmt.ADI].shape[0])]
@@ -138,7 +117,7 @@ def compute_adi_norm(paths: Sequence[str | Path], max_frames: int = 64) -> AdiNo
     for k in pick:
         by_file.setdefault(frames[k][0], []).append(frames[k][1])
     for p, idx in by_file.items():
-        with _open_cache(p) as f:
+        with open_cache(p) as f:
             for i in idx:
                 try:
                     adi = f[fmt.ADI][i].astype(np.float64)
@@ -224,6 +203,7 @@ class CacheDataset(Dataset):
         seed: int = 0,
         allow_incomplete: bool = False,
         raw: bool = False,
+        decoded: Sequence[str | Path | None] | None = None,
     ) -> None:
         if modality not in MODALITIES:
             raise ValueError(f"modality must be one of {MODALITIES}, got {modality!r}")
@@ -233,6 +213,9 @@ class CacheDataset(Dataset):
         if not paths:
             raise DataError("no cache given")
         self.paths = [Path(p) for p in paths]
+        if decoded is not None and len(decoded) != len(self.paths):
+            raise ValueError(f"decoded: one folder (or None) per cache, got {len(decoded)} for {len(self.paths)}")
+        self.decoded = [Path(d) if d is not None else None for d in (decoded or [None] * len(self.paths))]
         self.size = (h, w)
         self.flip = flip
         self.modality = modality
@@ -252,6 +235,7 @@ class CacheDataset(Dataset):
         self.native_sizes: list[tuple[int, int]] = []  # per item: the frame's own (H, W)
         self.lidar_modalities: list[str] = []  # per cache: 'adi' (LiDAR ADI, KITTI) or 'depth' (stereo, Cityscapes)
         self.array_shapes: list[tuple[int, int]] = []  # per cache: (H, W) of its frame arrays
+        self.decoded_names: dict[int, list[str]] = {}  # per cache with a decoded one: the arrays it holds
         for ci, p in enumerate(self.paths):
             self._index_cache(ci, p, need, allow_incomplete)
         self.lidar_modality = self.lidar_modalities[0]  # what the model's "lidar" input is computed from
@@ -274,13 +258,14 @@ class CacheDataset(Dataset):
             adi_norm.std if adi_norm else None,
         )
         self._files: dict[int, h5py.File] = {}
+        self._arrays: dict[int, dict[str, np.ndarray]] = {}  # per cache: its decoded arrays, memory-mapped
         self._pid = os.getpid()
 
     def _index_cache(self, ci: int, p: Path, need: list[str], allow_incomplete: bool) -> None:
         """Append cache ``ci``'s usable frames (ids, categories, native sizes) and what it holds."""
         if not p.is_file():
             raise DataError(f"{p}: cache file not found")
-        with _open_cache(p) as f:
+        with open_cache(p) as f:
             rows = _check_cache(p, f, need, allow_incomplete)
             ids = [as_str(x) for x in f[fmt.FRAME_IDS][:]]
             cats = [as_str(x) for x in f[fmt.CATEGORIES][:]] if fmt.CATEGORIES in f else [""] * len(ids)
@@ -295,6 +280,13 @@ class CacheDataset(Dataset):
             self.has.append({k: k in f for k in (fmt.LABEL, fmt.DEPTH, fmt.NORMALS, fmt.NORMALS_VALID, fmt.CALIB)})
             self.lidar_modalities.append(as_str(f.attrs.get(fmt.ATTR_LIDAR_MODALITY, fmt.LIDAR_FROM_ADI)))
             self.array_shapes.append((int(ref.shape[1]), int(ref.shape[2])))
+            folder = self.decoded[ci]
+            if folder is not None:
+                specs = array_specs(f)
+                status, why = check_decoded(folder, source_stamp(p, f), specs)
+                if status != "fresh":
+                    raise DataError(f"{why}; rebuild it with `roadseg decode-cache {p} --out {folder.parent}`")
+                self.decoded_names[ci] = [s.name for s in specs]
         for r in rows:
             self.items.append((ci, int(r)))
             self.frame_ids.append(ids[r])
@@ -307,16 +299,21 @@ class CacheDataset(Dataset):
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state["_files"] = {}
+        state["_arrays"] = {}
         return state
 
     def set_epoch(self, epoch: int) -> None:
         """Epoch number for the flip decisions (call before each epoch's DataLoader iterator)."""
         self.epoch = int(epoch)
 
-    def _file(self, ci: int) -> h5py.File:
-        if os.getpid() != self._pid:  # forked worker: never reuse the parent's handles
-            self._files = {}
+    def _this_process(self) -> None:
+        """Forget the handles of another process (a forked worker never reuses its parent's)."""
+        if os.getpid() != self._pid:
+            self._files, self._arrays = {}, {}
             self._pid = os.getpid()
+
+    def _file(self, ci: int) -> h5py.File:
+        self._this_process()
         f = self._files.get(ci)
         if f is None:
             f = h5py.File(self.paths[ci], "r")
@@ -327,7 +324,7 @@ class CacheDataset(Dataset):
         """Close the file handles this process opened."""
         for f in self._files.values():
             f.close()
-        self._files = {}
+        self._files, self._arrays = {}, {}
 
     def flipped(self, index: int) -> bool:
         """Whether item ``index`` is mirrored in the current epoch."""
@@ -373,22 +370,40 @@ class CacheDataset(Dataset):
         """The compact arrays of an item (roadseg_model.data.batch): stored dtypes at the stored size, the RGB image
         resized and mirrored, the nearest-resize maps; targets filled as unknown where the cache has none."""
         ci, r = self.items[index]
-        f = self._file(ci)
         H, W = self.native_sizes[index]
         flip = self.flipped(index)
+        dec = self._decoded_arrays(ci)
+        f = self._file(ci) if dec is None else None
+        held = dec if dec is not None else f
 
-        def rd(key: str) -> np.ndarray:
-            return read_native(f, key, r, (H, W), self.stored_shape, self.paths[ci], self.frame_ids[index])
+        def rd(key: str, padded: bool = True) -> np.ndarray:
+            if dec is not None:  # a copy out of the memory-mapped decoded cache
+                return native_rows(dec[key], r, (H, W), self.stored_shape) if padded else np.array(dec[key][r, :H, :W])
+            if padded:
+                return read_native(f, key, r, (H, W), self.stored_shape, self.paths[ci], self.frame_ids[index])
+            return read_rows(f, key, r, H, W, self.paths[ci], self.frame_ids[index])
 
         raw: dict[str, torch.Tensor] = {"flip": torch.tensor(flip)}
         raw.update(nearest_maps((H, W), self.size, flip))
         if self.use_rgb:
-            rgb = resize_rgb(read_rows(f, fmt.RGB, r, H, W, self.paths[ci], self.frame_ids[index]), self.size)
+            rgb = resize_rgb(rd(fmt.RGB, padded=False), self.size)
             raw["rgb"] = torch.from_numpy(np.ascontiguousarray(rgb[:, ::-1] if flip else rgb))
         keys = (list(LIDAR_KEYS) if self.use_lidar else []) + (list(TARGET_KEYS) if self.targets else [])
         for key in keys:
-            raw[key] = torch.from_numpy(rd(key) if key in f else self._unknown(key, raw))
+            raw[key] = torch.from_numpy(rd(key) if key in held else self._unknown(key, raw))  # type: ignore[operator]
         return raw
+
+    def _decoded_arrays(self, ci: int) -> dict[str, np.ndarray] | None:
+        """Cache ``ci``'s decoded arrays, memory-mapped in this process (None without a decoded cache)."""
+        folder = self.decoded[ci]
+        if folder is None:
+            return None
+        self._this_process()
+        arrays = self._arrays.get(ci)
+        if arrays is None:
+            arrays = open_arrays(folder, self.decoded_names[ci])
+            self._arrays[ci] = arrays
+        return arrays
 
     def _unknown(self, key: str, raw: dict[str, torch.Tensor]) -> np.ndarray:
         """A target the cache does not hold, as the per-item path filled it: label 255, depth and normals 0, and
@@ -458,7 +473,7 @@ def read_rows(f: h5py.File, name: str, r: int, H: int, W: int, path: Path, frame
 
 def cache_has_labels(path: str | Path, sample: int = 3) -> bool:
     """Whether a cache holds road labels: some evaluated pixel (0 or 1) in one of its first ``sample`` frames."""
-    with _open_cache(path) as f:
+    with open_cache(path) as f:
         if fmt.LABEL not in f:
             return False
         lab = f[fmt.LABEL]
