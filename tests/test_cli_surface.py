@@ -23,7 +23,7 @@ ADI_PREP_COMMANDS = [
     "export-png",
     "calib",
 ]
-ROADSEG_COMMANDS = ["summary", "train", "eval", "predict", "export", "ablate", "paper"]
+ROADSEG_COMMANDS = ["summary", "train", "decode-cache", "eval", "predict", "export", "ablate", "paper"]
 
 
 @pytest.mark.parametrize("name", ADI_PREP_COMMANDS)

@@ -1,6 +1,7 @@
 """The training input pipeline: raw items (stored dtypes, native size) prepared as a batch give the per-item path's
 tensors bit for bit (the oracle: tests/cache_item_reference.py, revision 21c6a31's code), and a training run on
-them has the same loss curve and weights as one fed by the per-item path."""
+them, read from the LZF chunks or from the decoded cache, has the same loss curve and weights as one fed by the
+per-item path."""
 
 from __future__ import annotations
 
@@ -158,18 +159,33 @@ class PerItemDataset(CacheDataset):
         return {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
 
 
-def test_a_training_run_gives_the_per_item_paths_loss_curve_and_weights(caches, tmp_path, monkeypatch):
+def test_a_training_run_gives_the_per_item_paths_loss_curve_and_weights_from_lzf_or_decoded_caches(
+    caches, tmp_path, monkeypatch
+):
     cfg = get_config("paper-fusion-sd-n", backbone="hrnet_w18_small_v2")
     tcfg = TrainConfig(
         epochs=2, batch_size=2, lr=1e-3, workers=0, height=32, width=64, seed=3, flip=True, precise_bn_batches=2
     )
     runs = {}
-    for name in ("batch", "per_item"):
+    # raw batches from the LZF chunks, from the decoded cache (data.decoded), and the per-item oracle
+    for name in ("batch", "decoded", "per_item"):
         if name == "per_item":
             monkeypatch.setattr(loop, "CacheDataset", PerItemDataset)
-        runs[name] = train(cfg, tcfg, [caches[0]], [caches[1]], tmp_path / name, progress=False, log=lambda _m: None)
+        decoded = tmp_path / "decoded_caches" if name == "decoded" else None
+        runs[name] = train(
+            cfg,
+            tcfg,
+            [caches[0]],
+            [caches[1]],
+            tmp_path / name,
+            progress=False,
+            log=lambda _m: None,
+            decoded_dir=decoded,
+        )
+    assert (tmp_path / "decoded_caches" / "a.decoded" / "decoded.json").is_file()
     curves = {n: [(r["train_total"], r["val_MaxF"]) for r in res["history"]] for n, res in runs.items()}
-    assert len(curves["batch"]) == 2 and curves["batch"] == curves["per_item"]
+    assert len(curves["batch"]) == 2 and curves["batch"] == curves["per_item"] == curves["decoded"]
     a = torch.load(tmp_path / "batch" / "last.pt", weights_only=True)["model"]
-    b = torch.load(tmp_path / "per_item" / "last.pt", weights_only=True)["model"]
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    for other in ("decoded", "per_item"):
+        b = torch.load(tmp_path / other / "last.pt", weights_only=True)["model"]
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), other

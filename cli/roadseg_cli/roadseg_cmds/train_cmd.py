@@ -117,6 +117,15 @@ def _explicit(ctx: click.Context, names: dict[str, str], values: dict) -> dict:
     "--checkpoint-every and --checkpoint-activations may change; any other option given with another value than "
     "the run's, or training caches preprocessed otherwise than the run's, is refused.",
 )
+@click.option(
+    "--decoded",
+    "decoded_dir",
+    default=None,
+    type=click.Path(file_okay=False),
+    help="Folder of decoded training caches (<cache name>.decoded/, uncompressed, memory-mapped; ~10 MB per KITTI "
+    "frame): built there on first use (or by `roadseg decode-cache`), rebuilt when its cache changed, then read "
+    "instead of the LZF chunks (about 10x less CPU per item, the same batches bit for bit). May change on --resume.",
+)
 @click.option("--device", default=None, type=click.Choice(["cpu", "cuda"]), help="Default: CUDA when available.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @click.pass_context
@@ -131,6 +140,7 @@ def train(
     norm,
     alpha,
     resume,
+    decoded_dir,
     device,
     quiet,
     **train_opts,
@@ -151,6 +161,8 @@ def train(
         if not Path(p).is_file():
             raise click.ClickException(f"{p}: cache file not found")
     check_output(run_dir, "dir")
+    if decoded_dir is not None and Path(decoded_dir).is_file():
+        raise click.ClickException(f"{decoded_dir}: is a file; --decoded needs a folder")
     try:
         # train_opts: the TrainConfig fields (epochs, batch_size, lr, ... precise_bn_batches)
         model_cfg, tcfg = train_settings(config_name, resume, backbone, alpha, norm, **train_opts)
@@ -186,6 +198,7 @@ def train(
             log=click.echo,
             device=device,
             given=given,
+            decoded_dir=decoded_dir,
         )
     except (TrainingError, CheckpointError, DataError, PretrainedLoadError) as exc:
         raise click.ClickException(str(exc)) from exc

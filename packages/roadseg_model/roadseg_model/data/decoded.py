@@ -226,12 +226,22 @@ def _check_space(folder: Path, need: int) -> None:
         )
 
 
+def _allocated_npy(path: Path, spec: ArraySpec) -> np.memmap:
+    """A new .npy for ``spec`` memory-mapped for writing, its blocks allocated first (posix_fallocate where there is
+    one: a full disk is an OSError here, not a SIGBUS while writing through the map)."""
+    arr = np.lib.format.open_memmap(path, mode="w+", dtype=np.dtype(spec.dtype), shape=spec.shape)
+    if hasattr(os, "posix_fallocate"):
+        fd = os.open(path, os.O_RDWR)
+        try:
+            os.posix_fallocate(fd, 0, path.stat().st_size)
+        finally:
+            os.close(fd)
+    return arr
+
+
 def _decode_frames(f: h5py.File, source: Path, partial: Path, specs: Sequence[ArraySpec], bar) -> None:
     """Every frame of every array of ``f`` decoded into ``partial``/<name>.npy, flushed and fsync'ed."""
-    arrays = {
-        s.name: np.lib.format.open_memmap(partial / f"{s.name}.npy", mode="w+", dtype=np.dtype(s.dtype), shape=s.shape)
-        for s in specs
-    }
+    arrays = {s.name: _allocated_npy(partial / f"{s.name}.npy", s) for s in specs}
     n = specs[0].shape[0] if specs else 0
     ids = f[fmt.FRAME_IDS]
     for r in range(n):
@@ -261,6 +271,14 @@ def build_decoded(
     """Decode the training arrays of ``source`` into the decoded cache ``folder`` (replacing one there), atomically:
     the disk size is said before writing, refused when the file system lacks it; returns ``folder``."""
     source, folder = Path(source), Path(folder)
+    try:
+        return _build(source, folder, progress, say)
+    except OSError as exc:  # no permission, disk full, ...: nothing is left behind
+        raise DataError(f"{folder}: the decoded cache of {source} cannot be written ({exc})") from None
+
+
+def _build(source: Path, folder: Path, progress: Progress | None, say: Callable[[str], None]) -> Path:
+    """build_decoded's steps (OSError for the file system's refusals)."""
     folder.parent.mkdir(parents=True, exist_ok=True)
     _remove_leftovers(folder)
     with open_cache(source) as f:

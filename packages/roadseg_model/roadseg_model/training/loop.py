@@ -37,6 +37,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 
 from roadseg_model.data.cache_dataset import AdiNorm, CacheDataset, cache_has_labels, compute_adi_norm
+from roadseg_model.data.decoded import decoded_folder, ensure_decoded
 from roadseg_model.data.preprocessing import (
     PreprocessingMismatch,
     cache_contract,
@@ -175,12 +176,21 @@ def _open_datasets(
     train_paths: Sequence[str | Path],
     val_paths: Sequence[str | Path],
     adi_norm: AdiNorm | None,
+    decoded: Sequence[Path] | None = None,
 ) -> tuple[CacheDataset, CacheDataset]:
-    """Training (with flips) and validation datasets at the network size; caches without road labels refused."""
+    """Training (with flips) and validation datasets at the network size; caches without road labels refused.
+    ``decoded``: the training caches' decoded caches (data.decoded), read instead of their LZF chunks."""
     size = (tcfg.height, tcfg.width)
     # raw items: the workers decode, the training device resizes, flips and normalises (_loss_on_batch)
     train_ds = CacheDataset(
-        train_paths, size=size, flip=tcfg.flip, modality=model_cfg.inputs, adi_norm=adi_norm, seed=tcfg.seed, raw=True
+        train_paths,
+        size=size,
+        flip=tcfg.flip,
+        modality=model_cfg.inputs,
+        adi_norm=adi_norm,
+        seed=tcfg.seed,
+        raw=True,
+        decoded=decoded,
     )
     val_ds = CacheDataset(val_paths, size=size, flip=False, modality=model_cfg.inputs, adi_norm=adi_norm)
     if len(train_ds) == 0:
@@ -443,10 +453,13 @@ def train(
     log: Callable[[str], None] = print,
     device: str | None = None,
     given: Mapping[str, Any] | None = None,
+    decoded_dir: str | Path | None = None,
 ) -> dict[str, Any]:
     """Train (or continue with ``resume``) a run in ``run_dir``; returns {'epochs', 'best_maxf', 'history'}.
 
     ``given``: the options set explicitly (name -> value); a resume refuses those that differ from last.pt's.
+    ``decoded_dir``: a folder of decoded training caches (data.decoded: built there when missing or stale, reused
+    when their source is unchanged) that the loader reads instead of the LZF chunks; the same batches bit for bit.
     """
     info = setup_distributed(device)
     run_dir = Path(run_dir)
@@ -454,9 +467,14 @@ def train(
     model_cfg, tcfg, adi_norm, ck = _restore_settings(model_cfg, tcfg, train_paths, run_dir, resume, say, given)
     if info.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
+    decoded = None
+    if decoded_dir is not None:  # built by rank 0 while the others wait
+        if info.is_main:
+            ensure_decoded(train_paths, decoded_dir, progress or None, say)
+        decoded = [decoded_folder(decoded_dir, p) for p in train_paths]
     barrier(info)
     seed_everything(tcfg.seed)
-    train_ds, val_ds = _open_datasets(model_cfg, tcfg, train_paths, val_paths, adi_norm)
+    train_ds, val_ds = _open_datasets(model_cfg, tcfg, train_paths, val_paths, adi_norm, decoded)
     config = _run_config(model_cfg, tcfg, train_paths, val_paths, adi_norm, ck, info, pretrained, say)
     if info.is_main:
         (run_dir / "config.json").write_text(json.dumps(config, indent=1))
