@@ -17,9 +17,9 @@ Layout of a decoded cache, a folder ``<out>/<source stem>.decoded/``:
 The folder is built under a hidden ``.<name>.<pid>.partial`` beside it and renamed at the end
 (adi_prep.base.atomic.replace_dir); an exception (Ctrl-C included) removes the partial folder, and a build
 finds and removes those left by a killed process. A decoded cache is used only while its source is unchanged
-(:func:`check_decoded`): a stale one (same source path, other stamp) is rebuilt by :func:`ensure_decoded`, one
-made from another cache is refused, naming both. The metadata (frame ids, sizes, calibration) and everything
-but the training arrays are still read from the source, which must stay in place.
+(:func:`check_decoded`): a stale one (same source path, other stamp) or a damaged one is rebuilt by
+:func:`ensure_decoded`, one made from another cache is refused, naming both. The metadata (frame ids, sizes,
+calibration) and everything but the training arrays are still read from the source, which must stay in place.
 """
 
 from __future__ import annotations
