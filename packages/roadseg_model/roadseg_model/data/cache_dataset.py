@@ -21,6 +21,10 @@ collated batch of them into the tensors above on the training device, the same b
 the decoding of the chunks (measured: ~25 ms of a KITTI-size frame's ~27 ms on one core, against 147 ms for
 the per-item preparation at 384x1280). Items without ``raw`` are prepared the same way as a batch of one.
 
+With ``decoded`` (per cache, the folder of its decoded cache or None: roadseg_model.data.decoded, checked against
+its source when the dataset is made) the frame arrays of a raw item are copied out of the memory-mapped decoded
+cache instead of decoded from the chunks: the same arrays, ~3.5 ms per KITTI-size item on one core.
+
 h5py handles are opened lazily in the process that reads (so each DataLoader worker opens its own after fork)
 and are never pickled. A cache is untrusted input: every cache is checked by ``input_guard.validate_cache``
 (declared shapes, dtypes, chunking, counts, storage, links, names) when it is first opened, before anything is
