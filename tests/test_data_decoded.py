@@ -171,3 +171,13 @@ def test_decode_cache_command_builds_then_keeps_an_up_to_date_one(caches, tmp_pa
     assert res.exit_code == 0 and "up to date" in res.output
     res = CliRunner().invoke(roadseg_main, ["decode-cache", str(tmp_path / "none.h5"), "--out", str(out)])
     assert res.exit_code != 0 and "none.h5: cache file not found" in res.output and "Traceback" not in res.output
+
+
+def test_train_refuses_a_decoded_folder_that_is_a_file(caches, tmp_path):
+    bad = tmp_path / "decoded"
+    bad.write_text("")
+    args = ["train", "--train", str(caches[0]), "--val", str(caches[1]), "--config", "paper-fusion-sd-n"]
+    res = CliRunner().invoke(roadseg_main, [*args, "--out", str(tmp_path / "run"), "--decoded", str(bad)])
+    assert res.exit_code != 0 and "'--decoded'" in res.output and "is a file" in res.output
+    assert "Traceback" not in res.output
+    assert not (tmp_path / "run").exists()

@@ -232,10 +232,12 @@ def _decode_once(cache: Path, out: Path) -> tuple[Path, dict[str, Any]]:
 
 
 def _frame_count(cache: Path) -> int:
+    """Frames of a cache."""
     import h5py
+    from adi_prep import cache_format as fmt
 
     with h5py.File(cache, "r") as f:
-        return int(f["frame_ids"].shape[0])
+        return int(f[fmt.FRAME_IDS].shape[0])
 
 
 def bench_loader(

@@ -34,8 +34,6 @@ def decode_cache(caches, out_dir, quiet) -> None:
     for p in caches:
         if not Path(p).is_file():
             raise click.ClickException(f"{p}: cache file not found")
-    if Path(out_dir).is_file():
-        raise click.ClickException(f"{out_dir}: is a file; --out needs a folder")
     try:
         folders = ensure_decoded(list(caches), out_dir, None if quiet else click_progress(), click.echo)
     except DataError as exc:

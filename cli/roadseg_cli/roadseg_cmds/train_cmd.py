@@ -161,8 +161,6 @@ def train(
         if not Path(p).is_file():
             raise click.ClickException(f"{p}: cache file not found")
     check_output(run_dir, "dir")
-    if decoded_dir is not None and Path(decoded_dir).is_file():
-        raise click.ClickException(f"{decoded_dir}: is a file; --decoded needs a folder")
     try:
         # train_opts: the TrainConfig fields (epochs, batch_size, lr, ... precise_bn_batches)
         model_cfg, tcfg = train_settings(config_name, resume, backbone, alpha, norm, **train_opts)
