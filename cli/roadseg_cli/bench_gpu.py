@@ -233,22 +233,26 @@ def onnxruntime_figures(backbone: str, size: tuple[int, int], device: str, runs:
 
 def loader_training(size: tuple[int, int], device: str, frames: int, batch: int, steps: int) -> dict[str, Any]:
     """Training steps fed by the input pipeline (benchmarks.loader.loader_step: 2 workers, raw items prepared on
-    ``device``) on KITTI-size toy frames: frames/s and the peak memory."""
+    ``device``) on KITTI-size toy frames, read from the decoded cache (roadseg_model.data.decoded; ``lzf``: the
+    same from the LZF chunks): frames/s and the peak memory."""
     import tempfile
 
     import torch
+    from roadseg_model.data.decoded import ensure_decoded
 
     from roadseg_cli.benchmarks.loader import loader_step, toy_kitti_cache
 
     cuda = device.startswith("cuda")
     with tempfile.TemporaryDirectory() as tmp:
         cache = toy_kitti_cache(Path(tmp) / "toy.h5", frames)
+        (folder,) = ensure_decoded([cache], Path(tmp) / "decoded", say=lambda _m: None)
         if cuda:
             torch.cuda.reset_peak_memory_stats()
-        out = loader_step(str(cache), size, device, batch, steps, workers=2)
-    out.update({"batch": batch, "config": "paper-fusion-sd-n", "backbone": "hrnet_w18_small_v2"})
-    if cuda:
-        out["peak_memory_gb"] = torch.cuda.max_memory_allocated() / 1e9
+        out = loader_step(str(cache), size, device, batch, steps, workers=2, decoded=str(folder))
+        if cuda:
+            out["peak_memory_gb"] = torch.cuda.max_memory_allocated() / 1e9
+        out["lzf"] = loader_step(str(cache), size, device, batch, steps, workers=2)
+    out.update({"batch": batch, "config": "paper-fusion-sd-n", "backbone": "hrnet_w18_small_v2", "reader": "decoded"})
     return out
 
 
@@ -385,9 +389,10 @@ def _markdown_report(res: dict[str, Any], backbone: str, batch: int) -> list[str
     lt, ddp = res.get("loader_training", {}), res.get("ddp", {})
     lines += [
         "",
-        f"training with the input pipeline (raw items, 2 workers, prepared on {res['device']}): "
-        f"{_fmt(lt, 'frames_per_s', spec='.2f')} frames/s, {_fmt(lt, 'step_s')} s per step, peak "
-        f"{_fmt(lt, 'peak_memory_gb', spec='.2f')} GB",
+        f"training with the input pipeline (raw items from the decoded cache, 2 workers, prepared on "
+        f"{res['device']}): {_fmt(lt, 'frames_per_s', spec='.2f')} frames/s, {_fmt(lt, 'step_s')} s per step, peak "
+        f"{_fmt(lt, 'peak_memory_gb', spec='.2f')} GB; from the LZF chunks "
+        f"{_fmt(lt.get('lzf', {}), 'frames_per_s', spec='.2f')} frames/s",
         f"memory table: {json.dumps(res.get('memory', {}))[:300]}",
         f"DDP ({ddp.get('launcher', 'torchrun')}, {ddp.get('backend', '?')}): {_fmt(ddp, 'step_s')} s per step",
         f"predict --drive: {json.dumps(res.get('predict_drive', {}))[:300]}",
