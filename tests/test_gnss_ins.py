@@ -125,7 +125,7 @@ def _plain_metres(pos: np.ndarray, ref: np.ndarray) -> np.ndarray:
 def test_poses_from_an_mcap_bag_of_the_synthetic_rig(drive, tmp_path: Path) -> None:
     """The drive's IMU (REP 103 body axes: x forward, y left, z up) and fixes (ENU covariance) as an MCAP bag:
     `adi-prep poses --bag` gives 10 Hz poses whose relative motion matches the truth."""
-    from adi_prep._testing import rosbag_writer as W
+    from adi_prep.synth import ros_bag as W
 
     ts = W.typestore_for("mcap")
     t0 = 1_600_000_000_000_000_000

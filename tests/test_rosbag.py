@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from adi_prep._testing import rosbag_writer as W
+from adi_prep.synth import ros_bag as W
 from adi_prep.readers.errors import InputFormatError, KittiFormatError
 from adi_prep.readers.ros_messages import decode_image
 from adi_prep.readers.rosbag import (

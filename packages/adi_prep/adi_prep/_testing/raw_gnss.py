@@ -10,7 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from adi_prep.navigation.frames import D_FLU_FRD
-from adi_prep.navigation.gnss_ins import GnssFixes, ImuSamples, ned_offset
+from adi_prep.navigation.gnss_ins import GnssFixes, ImuSamples
+from adi_prep.synth.gnss_receiver import ReceiverConfig, antenna_fixes
 from adi_prep.synth.layout import LayoutConfig, make_layout
 from adi_prep.synth.motion import MotionResult, simulate_motion
 from adi_prep.synth.motion_config import MotionConfig
@@ -54,15 +55,9 @@ def raw_gnss_drive(
     lla = m.true_lla_100hz[first]
     pos = np.stack([np.radians(lla[:, 0]), np.radians(lla[:, 1]), lla[:, 2]], -1)
     C = m.true_C_b_n_100hz[first]
-    step = max(int(round(cfg.imu_rate_hz / gnss_rate_hz)), 1)
-    idx = np.arange(step, len(t), step)
-    if outage is not None:
-        idx = idx[(t[idx] < outage[0]) | (t[idx] > outage[1])]
+    rc = ReceiverConfig(gnss_rate_hz, gnss_sigma_neu, lever_arm_b, outage)
+    fx = antenna_fixes(t, pos, C, cfg.imu_rate_hz, rc, seed)
     lever = np.asarray(lever_arm_b, dtype=float)
-    rng = np.random.default_rng([seed, 17])
-    noise = rng.standard_normal((len(idx), 3)) * np.asarray(gnss_sigma_neu)
-    ant = np.stack(
-        [ned_offset(pos[i], C[i] @ lever + np.array([n[0], n[1], -n[2]])) for i, n in zip(idx, noise, strict=True)]
+    return RawGnssDrive(
+        ImuSamples(t, f_b, w_b), GnssFixes(t[fx.index], fx.pos, fx.cov_neu), t, pos, C, lever, outage, m
     )
-    cov = np.broadcast_to(np.diag(np.square(gnss_sigma_neu)), (len(idx), 3, 3)).copy()
-    return RawGnssDrive(ImuSamples(t, f_b, w_b), GnssFixes(t[idx], ant, cov), t, pos, C, lever, outage, m)

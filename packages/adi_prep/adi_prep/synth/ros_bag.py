@@ -1,6 +1,6 @@
 """Write ROS 1 bags and ROS 2 bags (sqlite3, MCAP) with rosbags' writers: the synthetic world's sensors as
-sensor_msgs PointCloud2 / Imu / NavSatFix / CameraInfo / Image, so the bag reader is tested on the three
-storage formats with known contents.
+sensor_msgs PointCloud2 / Imu / NavSatFix / CameraInfo / Image, nav_msgs Odometry and tf2_msgs TFMessage
+(/tf_static), so the bag reader and the bag source are tested on the three storage formats with known contents.
 
 Messages are built from numpy arrays by one function per type; ``write_bag`` serialises them for the storage
 (ROS 1 wire format or CDR) with the typestore of that ROS generation.
@@ -19,11 +19,19 @@ import numpy as np
 BAG_KINDS = ("ros1", "sqlite3", "mcap")
 
 
-def typestore_for(kind: str) -> Any:
-    """The rosbags typestore of a storage kind's ROS generation (Noetic for ROS 1, Humble for ROS 2)."""
-    from rosbags.typesys import Stores, get_typestore
+#: tf2_msgs/TFMessage as ROS defines it (rosbags' Noetic store lacks it; its Humble store has the same)
+TF_MESSAGE_DEF = "geometry_msgs/TransformStamped[] transforms"
 
-    return get_typestore(Stores.ROS1_NOETIC if kind == "ros1" else Stores.ROS2_HUMBLE)
+
+def typestore_for(kind: str) -> Any:
+    """The rosbags typestore of a storage kind's ROS generation (Noetic for ROS 1, Humble for ROS 2), with
+    tf2_msgs/msg/TFMessage registered where the store lacks it."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC if kind == "ros1" else Stores.ROS2_HUMBLE)
+    if "tf2_msgs/msg/TFMessage" not in ts.types:
+        ts.register(get_types_from_msg(TF_MESSAGE_DEF, "tf2_msgs/msg/TFMessage"))
+    return ts
 
 
 @dataclass(frozen=True)
@@ -146,6 +154,68 @@ def camera_info(
         binning_x=0,
         binning_y=0,
         roi=roi,
+    )
+
+
+def camera_info_full(
+    ts: Any,
+    t_ns: int,
+    frame_id: str,
+    size: tuple[int, int],
+    model: tuple[np.ndarray, str, np.ndarray, np.ndarray, np.ndarray],
+) -> Any:
+    """A sensor_msgs/CameraInfo of an (H, W) camera from (K, distortion model, D, R, P) as ROS defines them."""
+    K, dist, D, R, P = model
+    msg = camera_info(ts, t_ns, frame_id, size, K, D, dist)
+    upper = hasattr(msg, "R")
+    setattr(msg, "R" if upper else "r", np.asarray(R, float).reshape(9))
+    setattr(msg, "P" if upper else "p", np.asarray(P, float).reshape(12))
+    return msg
+
+
+def _quaternion(ts: Any, q: np.ndarray) -> Any:
+    """A geometry_msgs/Quaternion of (x, y, z, w)."""
+    return ts.types["geometry_msgs/msg/Quaternion"](x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3]))
+
+
+def quaternion_xyzw(R: np.ndarray) -> np.ndarray:
+    """(x, y, z, w) unit quaternion of a rotation matrix (scipy's, w >= 0), as ROS messages carry rotations."""
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(np.asarray(R, float)).as_quat()
+    return q if q[3] >= 0 else -q
+
+
+def tf_static(ts: Any, t_ns: int, transforms: list[tuple[str, str, np.ndarray]]) -> Any:
+    """A tf2_msgs/TFMessage of (parent, child, T_parent_child 4x4): the pose of each child frame in its parent."""
+    T = ts.types
+    out = []
+    for parent, child, M in transforms:
+        M = np.asarray(M, float)
+        tr = T["geometry_msgs/msg/Transform"](
+            translation=_vector3(ts, M[:3, 3]), rotation=_quaternion(ts, quaternion_xyzw(M[:3, :3]))
+        )
+        out.append(
+            T["geometry_msgs/msg/TransformStamped"](header=header(ts, t_ns, parent), child_frame_id=child, transform=tr)
+        )
+    return T["tf2_msgs/msg/TFMessage"](transforms=out)
+
+
+def odometry(ts: Any, t_ns: int, frame_id: str, child_frame_id: str, T_frame_child: np.ndarray) -> Any:
+    """A nav_msgs/Odometry: the pose of child_frame_id in frame_id (zero covariance and twist)."""
+    T = ts.types
+    M = np.asarray(T_frame_child, float)
+    p = M[:3, 3]
+    pose = T["geometry_msgs/msg/Pose"](
+        position=T["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2])),
+        orientation=_quaternion(ts, quaternion_xyzw(M[:3, :3])),
+    )
+    twist = T["geometry_msgs/msg/Twist"](linear=_vector3(ts, np.zeros(3)), angular=_vector3(ts, np.zeros(3)))
+    return T["nav_msgs/msg/Odometry"](
+        header=header(ts, t_ns, frame_id),
+        child_frame_id=child_frame_id,
+        pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
+        twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=np.zeros(36)),
     )
 
 
