@@ -2,6 +2,7 @@
 
 from roadseg_cli.adi_prep_cmds import (
     align_check_cmd,
+    bag_cmd,
     calib_cmd,
     cityscapes_cmd,
     export_png_cmd,
@@ -24,6 +25,7 @@ main = command_group(
         poses_fleet_cmd.poses_fleet,
         align_check_cmd.align_check,
         kitti_cmd.kitti,
+        bag_cmd.bag,
         road_cmd.road,
         cityscapes_cmd.cityscapes,
         export_png_cmd.export_png,

@@ -73,7 +73,7 @@ def describe_path(path: Path, camera: int = 2) -> tuple[str, int]:
     """(summary text, number of problems) for any supported path; unsupported paths raise click.ClickException."""
     from adi_prep.readers.errors import KittiFormatError
     from adi_prep.readers.raw import RawDrive, is_raw_drive
-    from adi_prep.readers.rosbag import describe_bag, is_bag
+    from adi_prep.readers.rosbag import is_bag
     from adi_prep.readers.summary import (
         describe_date_folder,
         describe_raw_drive,
@@ -83,12 +83,13 @@ def describe_path(path: Path, camera: int = 2) -> tuple[str, int]:
         is_raw_root,
         is_road_folder,
     )
+    from adi_prep.sources.bag import describe_bag_input
 
     if not path.exists():
         raise click.ClickException(f"{path}: no such file or folder")
     try:
         if is_bag(path):
-            text, problems = describe_bag(path)
+            text, problems = describe_bag_input(path)
             return text, len(problems)
         if path.is_file():
             return _describe_file(path), 0

@@ -22,7 +22,7 @@ from adi_prep.readers.scan_times import TIMESTAMP_FALLBACKS
 from adi_prep.sources.protocol import FrameReader
 from adi_prep.sources.record import CameraRecord
 
-POSE_SOURCES = ("smoother", "filter", "oxts", "groundtruth")
+POSE_SOURCES = ("smoother", "filter", "oxts", "groundtruth", "odometry")
 ROAD_SPLITS = ("train", "val", "test")
 TRAIN_MAX_INDEX = 67  # public 3MT code: indices 000000-000067 of each category train, the rest validate
 TRAIN_FRACTION = 0.7  # categories without indices above 67 (small synthetic sets): the first 70 % train
@@ -38,7 +38,7 @@ class PrepConfig:
     """Every parameter that changes the cache's content (stored as the cache's ``params``)."""
 
     adi_mode: Literal["temporal", "standard", "plard"] = "temporal"
-    pose_source: Literal["smoother", "filter", "oxts", "groundtruth"] = "smoother"
+    pose_source: Literal["smoother", "filter", "oxts", "groundtruth", "odometry"] = "smoother"
     # scan times when velodyne_points/timestamps.txt is bad: 'none' stops, 'oxts' takes the synced OXTS stamps
     # (readers.scan_times; a missing file always falls back to them, reported)
     timestamp_fallback: Literal["none", "oxts"] = "none"

@@ -271,3 +271,36 @@ def decode_compressed_image(msg: Any, where: str) -> np.ndarray:
     if img.ndim == 2:
         img = np.repeat(img[:, :, None], 3, -1)
     return np.ascontiguousarray(img[:, :, 2::-1])
+
+
+def pose_matrix(position: np.ndarray, quaternion_xyzw: np.ndarray) -> np.ndarray:
+    """The 4x4 T_parent_child of a position (x, y, z) and a quaternion (x, y, z, w) as geometry_msgs carry
+    them, the quaternion normalised (scipy's Rotation; the caller rejects a zero one)."""
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(np.asarray(quaternion_xyzw, float)).as_matrix()
+    T[:3, 3] = np.asarray(position, float)
+    return T
+
+
+@dataclass(frozen=True)
+class StaticTransform:
+    """One geometry_msgs/TransformStamped of /tf_static: the pose T_parent_child of frame ``child`` in ``parent``."""
+
+    parent: str
+    child: str
+    T_parent_child: np.ndarray
+
+
+def decode_tf_message(msg: Any, where: str) -> list[StaticTransform]:
+    """The transforms of a tf2_msgs/TFMessage (leading '/' of frame names dropped, as tf2 does)."""
+    out = []
+    for ts in msg.transforms:
+        r, p = ts.transform.rotation, ts.transform.translation
+        q = np.array([r.x, r.y, r.z, r.w], float)
+        if not np.isfinite(q).all() or not np.any(q):
+            raise InputFormatError(where, f"transform {ts.header.frame_id} -> {ts.child_frame_id}: invalid quaternion")
+        T = pose_matrix(np.array([p.x, p.y, p.z], float), q)
+        out.append(StaticTransform(str(ts.header.frame_id).lstrip("/"), str(ts.child_frame_id).lstrip("/"), T))
+    return out

@@ -24,11 +24,13 @@ from adi_prep.readers.ros_messages import (
     GnssFix,
     ImuSample,
     OdometrySample,
+    StaticTransform,
     decode_camera_info,
     decode_fix,
     decode_imu,
     decode_odometry,
     decode_point_cloud,
+    decode_tf_message,
     stamp_ns,
 )
 
@@ -41,6 +43,8 @@ ROLE_TYPES = {
     "gnss": ("sensor_msgs/msg/NavSatFix",),
     "odometry": ("nav_msgs/msg/Odometry",),
 }
+#: the topic static transforms are published on (tf2_ros's static broadcaster)
+TF_STATIC_TOPIC = "/tf_static"
 
 T = TypeVar("T")
 
@@ -240,6 +244,87 @@ def read_camera_info(path: str | Path, topic: str) -> CameraModel:
 def _camera_info_with_stamp(msg: Any, where: str) -> tuple[int, CameraModel]:
     """(stamp ns, model) of one CameraInfo message."""
     return stamp_ns(msg.header), decode_camera_info(msg, where)
+
+
+def read_stamps(path: str | Path, topic: str) -> np.ndarray:
+    """The header stamps (ns) of every message of a topic, checked to increase strictly (read_topic)."""
+    return np.array(list(read_topic(path, topic, lambda m, w: stamp_ns(m.header), lambda t: t)), dtype=np.int64)
+
+
+def read_tf_static(path: str | Path, topic: str = TF_STATIC_TOPIC) -> list[StaticTransform]:
+    """Every static transform of the bag (none when it has no such topic); latched copies of one transform
+    repeat it, the last one counts."""
+    with open_bag(path) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        out: dict[tuple[str, str], StaticTransform] = {}
+        for i, (conn, _, raw) in enumerate(_messages(reader, path, conns)):
+            try:
+                msg = reader.deserialize(raw, conn.msgtype)
+            except Exception as exc:  # rosbags' deserialiser raises plain errors on truncated messages
+                raise InputFormatError(f"{path} topic {topic}", f"message {i} does not deserialise ({exc})") from None
+            for t in decode_tf_message(msg, f"{path} topic {topic}"):
+                out[(t.parent, t.child)] = t
+        return list(out.values())
+
+
+class TopicCursor:
+    """Messages of one topic by position, in one process: reads forward through the bag (never the whole bag per
+    message) and keeps the last ``keep`` raw messages, so that the frames t, t-1, t-2 of a forward run are read
+    once; a position behind those reopens the topic (counted in ``rewinds``)."""
+
+    def __init__(self, path: str | Path, topic: str, keep: int = 4) -> None:
+        self.path, self.topic, self.keep = str(path), topic, keep
+        self.rewinds = 0
+        self._reader: Any = None
+        self._it: Iterator[tuple[Any, int, bytes]] | None = None
+        self._next = 0  # position of the message the iterator yields next
+        self._recent: dict[int, tuple[Any, bytes]] = {}
+
+    def _open(self) -> None:
+        self.close()
+        from rosbags.highlevel import AnyReader
+        from rosbags.typesys import Stores, get_typestore
+
+        try:
+            self._reader = AnyReader([Path(self.path)], default_typestore=get_typestore(Stores.LATEST))
+            self._reader.open()
+        except Exception as exc:  # the bag changed or vanished since it was opened for its frames
+            raise InputFormatError(self.path, f"cannot reopen the bag ({exc})") from None
+        conns = [c for c in self._reader.connections if c.topic == self.topic]
+        if not conns:
+            raise InputFormatError(self.path, f"no topic {self.topic!r}")
+        self._it = _messages(self._reader, self.path, conns)
+        self._next = 0
+
+    def message(self, position: int) -> Any:
+        """The deserialised message at a position of the topic."""
+        if position not in self._recent:
+            if self._it is None or position < self._next:
+                if self._it is not None:
+                    self.rewinds += 1
+                self._open()
+            assert self._it is not None
+            while self._next <= position:
+                got = next(self._it, None)
+                if got is None:
+                    raise InputFormatError(f"{self.path} topic {self.topic}", f"no message {position}: the bag changed")
+                self._recent[self._next] = (got[0], got[2])
+                self._next += 1
+                for old in [k for k in self._recent if k <= self._next - 1 - self.keep]:
+                    del self._recent[old]
+        conn, raw = self._recent[position]
+        try:
+            return self._reader.deserialize(raw, conn.msgtype)
+        except Exception as exc:  # rosbags' deserialiser raises plain errors on truncated messages
+            raise InputFormatError(
+                f"{self.path} topic {self.topic}", f"message {position} does not deserialise ({exc})"
+            ) from None
+
+    def close(self) -> None:
+        """Close the bag (a later message reopens it)."""
+        if self._reader is not None:
+            self._reader.close()
+        self._reader, self._it, self._recent = None, None, {}
 
 
 def is_bag(path: str | Path) -> bool:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from adi_prep.navigation.epochs import NavigationError
 from adi_prep.navigation.ins_gnss import NavConfig
 from adi_prep.navigation.poses import MAX_EXTRAPOLATION_S, estimate_scan_poses, interpolate_poses, poses_from_run
 from adi_prep.readers.errors import InputFormatError
@@ -38,7 +39,11 @@ def _imu_gnss_poses(rec: ImuGnss, t_scans_ns: np.ndarray, pose_source: str) -> t
         raise ValueError("pose source 'oxts' needs an INS solution; a raw IMU and GNSS give 'filter' or 'smoother'")
     t0 = int(min(rec.t_imu_ns[0], rec.t_fix_ns[0]))
     fixes, notes = fixes_from_ros(rec.t_fix_ns, rec.lat_deg, rec.lon_deg, rec.alt_m, rec.cov_enu, rec.status, t0)
-    run = run_gnss_ins(imu_from_ros(rec.t_imu_ns, rec.gyro, rec.accel, t0), fixes, GnssInsConfig(), rec.name)
+    cfg = GnssInsConfig(lever_arm_b=rec.lever_arm_b)
+    try:
+        run = run_gnss_ins(imu_from_ros(rec.t_imu_ns, rec.gyro, rec.accel, t0), fixes, cfg, rec.name)
+    except NavigationError as exc:  # e.g. a track too short to align the heading: the input's problem
+        raise InputFormatError(rec.name, str(exc)) from None
     res = poses_from_run(run, (np.asarray(t_scans_ns, dtype=np.int64) - t0) / 1e9, pose_source, t0_ns=t0)
     return res.T_world_imu, notes + list(res.problems)
 

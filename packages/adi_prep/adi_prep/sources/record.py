@@ -62,6 +62,7 @@ class ImuGnss:
     cov_enu: np.ndarray  # (F, 3, 3) m^2, NaN where the receiver gives none
     status: np.ndarray  # (F,) int, < 0: no fix (NavSatStatus)
     name: str = "IMU + GNSS"  # where the records come from, for the reports
+    lever_arm_b: tuple[float, float, float] = (0.0, 0.0, 0.0)  # IMU -> antenna, body FRD (m)
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ from adi_prep.sources.protocol import Source
 #: the readers of the others, e.g. rosbags)
 BUILTIN: dict[str, str] = {
     "kitti": "adi_prep.sources.kitti_raw",
+    "bag": "adi_prep.sources.bag",
 }
 ENTRY_POINT_GROUP = "adi_prep.sources"
 

@@ -44,7 +44,7 @@ from adi_prep.readers.poses import write_poses_txt
 from adi_prep.readers.timestamps import write_timestamps
 from adi_prep.readers.velodyne import write_velodyne_bin
 from adi_prep.synth.camera import CameraModel, RenderConfig, render
-from adi_prep.synth.layout import LayoutConfig, make_layout
+from adi_prep.synth.layout import LayoutConfig, RoadLayout, make_layout
 from adi_prep.synth.lidar import LidarConfig, LidarScan, LidarSweep, column_times_ns, simulate_scan
 from adi_prep.synth.motion import MotionResult, simulate_motion
 from adi_prep.synth.motion_config import MotionConfig
@@ -203,15 +203,20 @@ class _World:
     lidar_cfg: LidarConfig
 
 
+def drive_motion(cfg: DriveConfig) -> tuple[MotionConfig, RoadLayout, MotionResult]:
+    """The motion configuration, the road layout and the true motion of a drive (deterministic in cfg)."""
+    motion_cfg = MotionConfig(s_start=cfg.s_start)
+    lc = LayoutConfig(length_m=_layout_length(cfg, motion_cfg), n_lanes=cfg.n_lanes)
+    layout = make_layout(lc, seed=cfg.seed)
+    return motion_cfg, layout, simulate_motion(layout, cfg.frames, cfg.seed, motion_cfg)
+
+
 def _build_world(date_dir: Path, cfg: DriveConfig) -> _World:
     """Write (or check) the calibration, then make the layout, the motion along it and the scene around it."""
     write_calibration(date_dir, cfg)
     cam, T_velo_imu = camera_model(date_dir)
     T_imu_velo = np.linalg.inv(T_velo_imu)
-    motion_cfg = MotionConfig(s_start=cfg.s_start)
-    lc = LayoutConfig(length_m=_layout_length(cfg, motion_cfg), n_lanes=cfg.n_lanes)
-    layout = make_layout(lc, seed=cfg.seed)
-    motion = simulate_motion(layout, cfg.frames, cfg.seed, motion_cfg)
+    motion_cfg, layout, motion = drive_motion(cfg)
     ego_xy = (motion.T_layout_world @ motion.T_world_imu_100hz)[:, :2, 3]
     scene_cfg = cfg.scene if cfg.marked == cfg.scene.marked else _with(cfg.scene, marked=cfg.marked)
     scene = build_scene(layout, cfg.seed, scene_cfg, ego_xy=ego_xy)
