@@ -1,6 +1,7 @@
-"""`roadseg predict --drive`: a raw drive preprocessed on the fly by adi_prep and streamed into the model's loop.
+"""`roadseg predict --drive / --bag`: any source (adi_prep.sources: a raw drive, a ROS bag ...) preprocessed on the
+fly by adi_prep and streamed into the model's loop.
 
-The preprocessing (pose estimation for the drive, then per frame: reading, projection, ADI, targets) runs through
+The preprocessing (pose estimation for the input, then per frame: reading, projection, ADI, targets) runs through
 adi_prep.cache (its per-frame jobs and compute, in the runner's process pool) with exactly the parameters of the
 model's training caches; the frames go to roadseg_model.predict.predict_frames in order (roadseg_model itself
 never imports adi_prep).
@@ -11,7 +12,7 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 from contextlib import closing
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +57,16 @@ def drive_prep_config(loaded, pose_source: str | None, adi_mode: str | None, all
 
 
 @dataclass(frozen=True)
+class StreamInput:
+    """What to stream: a path, its source kind (adi_prep.sources.registry), the kind's options and --frames."""
+
+    path: Path
+    kind: str = "kitti"
+    options: dict = field(default_factory=dict)
+    frames: str | None = None  # 'A:B' positions (cache.source_run.parse_frames); None: all
+
+
+@dataclass(frozen=True)
 class _TimedCompute:
     """The stream's compute (picklable, for the runner's pool): one frame's record and the seconds it took."""
 
@@ -85,25 +96,39 @@ def prepared_frames(jobs: list, prep, workers: int):
             yield it.payload, rec, t
 
 
-def drive_jobs(loaded, drive_path: Path, prep, bev: bool) -> tuple[list, float]:
-    """The drive's per-frame jobs (labels off) and the seconds its pose estimation took (temporal ADI only)."""
+def drive_jobs(loaded, inp: StreamInput, prep, bev: bool) -> tuple[list, float]:
+    """The input's per-frame jobs (labels off; --frames positions) and the seconds its pose estimation took
+    (temporal ADI only)."""
     try:
-        from adi_prep.cache.source_run import JobOptions, image_size, source_frame_jobs, source_frames, source_poses
+        from adi_prep.cache.source_run import (
+            JobOptions,
+            image_size,
+            parse_frames,
+            source_frame_jobs,
+            source_frames,
+            source_poses,
+        )
         from adi_prep.readers import KittiFormatError
         from adi_prep.sources.registry import open_source
     except ImportError as exc:  # pragma: no cover - adi_prep is part of this repository
-        raise click.ClickException(f"--drive needs adi_prep's per-frame pipeline ({exc})") from exc
+        raise click.ClickException(f"--drive / --bag need adi_prep's per-frame pipeline ({exc})") from exc
     from adi_prep.cache.writer import CacheError
 
     from roadseg_cli.options import without_option_hint
 
-    if bev:  # before any work: the drive's poses can take minutes
-        raise click.ClickException(f"{drive_path}: raw drives have no Tr_cam_to_road: --bev needs road frames")
+    if bev:  # before any work: the input's poses can take minutes
+        raise click.ClickException(f"{inp.path}: raw frames have no Tr_cam_to_road: --bev needs road frames")
+    options = dict(inp.options)
+    if inp.kind == "kitti":
+        options["timestamp_fallback"] = prep.timestamp_fallback
     try:
-        source = open_source(drive_path, "kitti", {"timestamp_fallback": prep.timestamp_fallback})
+        source = open_source(inp.path, inp.kind, options)
         t0 = time.perf_counter()
         temporal = loaded.cfg.uses_lidar and prep.adi_mode == "temporal"
         refs = source_frames(source)
+        positions = list(parse_frames(inp.frames, len(refs)))
+        if not positions:
+            raise ValueError(f"--frames {inp.frames} selects none of its {len(refs)} frames")
         # standard ADI / RGB-only models need no registration of earlier scans: identity poses, standard jobs
         if temporal:
             poses, problems = source_poses(source, refs, prep.pose_source)
@@ -113,12 +138,12 @@ def drive_jobs(loaded, drive_path: Path, prep, bev: bool) -> tuple[list, float]:
             click.echo(f"warning: {p}", err=True)
         pose_s = time.perf_counter() - t0
         reader = source.reader()
-        size = image_size(reader, refs[0].image)  # every image must have the first one's size
+        size = image_size(reader, refs[positions[0]].image)  # every image must have the first one's size
         how = JobOptions(labels=False, image_size=size, reader=reader)
-        jobs = source_frame_jobs(source, refs, range(len(refs)), poses, prep, how)
+        jobs = source_frame_jobs(source, refs, positions, poses, prep, how)
     except (KittiFormatError, CacheError, ValueError, FileNotFoundError) as exc:
         # predict takes the training caches' scan-time policy: it has no --timestamp-fallback to suggest
-        raise click.ClickException(f"{drive_path}: {without_option_hint(exc)}") from exc
+        raise click.ClickException(f"{inp.path}: {without_option_hint(exc)}") from exc
     if not temporal:
         for j in jobs:
             j.standard = True
@@ -130,7 +155,7 @@ def drive_panel(rgb: np.ndarray, adi: np.ndarray | None, adi_valid: np.ndarray |
     from adi_prep.cache.export import adi_channel_panels, legend_strip
 
     W = rgb.shape[1]
-    rows = [legend_strip(W, ["camera image (image_02)"]), rgb]
+    rows = [legend_strip(W, ["camera image"]), rgb]
     if adi is not None and adi_valid is not None:
         rows.append(adi_channel_panels(adi, adi_valid))
     if "road_prob" in pred:
@@ -146,7 +171,7 @@ def _frames(jobs: list, prep, workers: int) -> Iterator[PreparedFrame]:
 
 def predict_drive(
     loaded,
-    drive_path: Path,
+    inp: StreamInput,
     writer: PredictionWriter,
     prep,
     bev: bool,
@@ -154,8 +179,8 @@ def predict_drive(
     progress: Progress | None = None,
     forward: Forward | None = None,
 ) -> tuple[Timings, float]:
-    """Preprocess and predict every frame of a raw drive (PNGs and panels); (timings, pose estimation seconds)."""
-    jobs, pose_s = drive_jobs(loaded, drive_path, prep, bev)
+    """Preprocess and predict the frames of an input (PNGs and panels); (timings, pose estimation seconds)."""
+    jobs, pose_s = drive_jobs(loaded, inp, prep, bev)
     label = f"preprocessing ({prep_workers} worker{'s' if prep_workers != 1 else ''}) + predicting"
     frames = _frames(jobs, prep, prep_workers)
     # with workers the three stages overlap (preprocessing in them, the model here, the PNG writes behind it);

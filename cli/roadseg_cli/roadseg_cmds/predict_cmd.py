@@ -13,7 +13,11 @@ from pathlib import Path
 import click
 from roadseg_model.predict import depth_png, output_name
 
+from roadseg_cli.adi_prep_cmds.bag_cmd import bag_options_of, bag_source_options
 from roadseg_cli.options import check_output, click_progress, run_lock
+
+#: the pose sources of adi_prep.cache.jobs.POSE_SOURCES (written out: importing adi_prep at start-up is slow)
+POSE_SOURCES = ("smoother", "filter", "oxts", "groundtruth", "odometry")
 
 __all__ = ["depth_png", "output_name", "predict"]
 
@@ -43,6 +47,26 @@ def _remove_if_empty(out: Path) -> None:
         pass
 
 
+def _stream_input(caches, drive, bag, frames, bev: bool, bag_opts: dict):
+    """The drive or bag to stream (None for --data), after the checks that need neither model nor input."""
+    from roadseg_cli.drive_stream import StreamInput
+
+    if sum(bool(x) for x in (caches, drive, bag)) != 1:
+        raise click.ClickException("give either --data CACHE (one or more), --drive DIR or --bag BAG")
+    if (drive or bag) and bev:  # refused before the model, the input's poses or any output
+        raise click.ClickException(
+            f"{drive or bag}: raw frames have no Tr_cam_to_road: --bev needs road frames (--data)"
+        )
+    if caches and frames:
+        raise click.ClickException("--frames selects frames of --drive or --bag (a cache is predicted whole)")
+    source_opts = bag_options_of(bag_opts)
+    if source_opts and not bag:
+        raise click.ClickException(f"{', '.join(sorted(source_opts))}: options of --bag only")
+    if caches:
+        return None
+    return StreamInput(Path(bag), "bag", source_opts, frames) if bag else StreamInput(Path(drive), "kitti", {}, frames)
+
+
 @click.command("predict")
 @click.option("--ckpt", required=True, type=click.Path(dir_okay=False), help="Checkpoint (best.pt / last.pt).")
 @click.option("--data", "caches", multiple=True, type=click.Path(dir_okay=False), help="Cache(s) to predict on.")
@@ -53,6 +77,15 @@ def _remove_if_empty(out: Path) -> None:
     type=click.Path(file_okay=False),
     help="A raw KITTI drive (<date>_drive_<n>_sync): preprocessed on the fly.",
 )
+@click.option(
+    "--bag",
+    "bag",
+    default=None,
+    type=click.Path(exists=True),
+    help="A ROS 1 / ROS 2 / MCAP bag (as `adi-prep bag` reads it): preprocessed on the fly.",
+)
+@click.option("--frames", default=None, metavar="A:B", help="--drive / --bag: frame positions A..B-1 (Python slice).")
+@bag_source_options
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Output directory.")
 @click.option("--bev", is_flag=True, help="Also write bird's-eye-view probability PNGs (needs Tr_cam_to_road).")
 @click.option(
@@ -61,8 +94,8 @@ def _remove_if_empty(out: Path) -> None:
 @click.option(
     "--pose-source",
     default=None,
-    type=click.Choice(["smoother", "filter", "oxts", "groundtruth"]),
-    help="Poses for the temporal ADI of a raw drive (default: the training caches' pose source).",
+    type=click.Choice(POSE_SOURCES),
+    help="Poses for the temporal ADI of a raw drive or a bag (default: the training caches' pose source).",
 )
 @click.option(
     "--adi",
@@ -100,6 +133,8 @@ def predict(
     ckpt,
     caches,
     drive,
+    bag,
+    frames,
     out,
     bev,
     batch_size,
@@ -109,6 +144,7 @@ def predict(
     allow_preprocessing_mismatch,
     engine,
     device,
+    **bag_opts,
 ) -> None:
     """Write road probability PNGs named as the KITTI benchmark expects, depth PNGs and overlays.
 
@@ -138,10 +174,7 @@ def predict(
     from roadseg_cli.drive_stream import predict_drive
 
     check_output(out, "dir")
-    if bool(caches) == bool(drive):
-        raise click.ClickException("give either --data CACHE (one or more) or --drive DIR")
-    if drive and bev:  # refused before the model, the drive's poses or any output
-        raise click.ClickException(f"{drive}: raw drives have no Tr_cam_to_road: --bev needs road frames (--data)")
+    inp = _stream_input(caches, drive, bag, frames, bev, bag_opts)
     device = device or ("cuda" if torch.cuda.is_available() and engine == "eager" else "cpu")
     try:
         loaded = load_model(ckpt, device)
@@ -163,11 +196,9 @@ def predict(
             times = predict_caches(loaded, list(caches), writer, batch_size, bev, click_progress(), forward)
             extra, what = "", "preprocessing (cache read + resize)"
         else:
-            times, pose_s = predict_drive(
-                loaded, Path(drive), writer, prep, bev, prep_workers, click_progress(), forward
-            )
+            times, pose_s = predict_drive(loaded, inp, writer, prep, bev, prep_workers, click_progress(), forward)
             click.echo(stream_summary(times, prep_workers))
-            extra, what = f"; pose estimation for the drive {pose_s:.2f} s", "preprocessing (read, project, ADI)"
+            extra, what = f"; pose estimation for the input {pose_s:.2f} s", "preprocessing (read, project, ADI)"
     except (DataError, PredictError) as exc:
         raise click.ClickException(str(exc)) from exc
     finally:
