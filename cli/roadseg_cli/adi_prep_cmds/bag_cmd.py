@@ -43,10 +43,9 @@ def bag_source_options(f: Callable) -> Callable:
         click.option(
             "--pair-tolerance-ms",
             type=POSITIVE,
-            default=50.0,
-            show_default=True,
-            help="A scan takes the camera image nearest in time if within this; scans without one are left out "
-            "(reported).",
+            default=None,
+            help="A scan takes the camera image nearest in time if within this (default 50 ms); scans without "
+            "one are left out (reported).",
         ),
     ]
     for opt in reversed(opts):

@@ -87,6 +87,14 @@ import click
     type=click.FloatRange(0.0, 1.0, min_open=True),
     help="With --cityscapes: image size as a fraction of the real 1024x2048 (0.125: 128x256).",
 )
+@click.option(
+    "--bags",
+    default=None,
+    metavar="KINDS",
+    help="Also write the drive as ROS bags, comma-separated of ros1, sqlite3, mcap: DIR/bags/<drive>.bag, "
+    "DIR/bags/<drive>_sqlite3/, DIR/bags/<drive>_mcap/ (100 Hz IMU, GNSS fixes, CameraInfo, /tf_static, the true "
+    "poses as Odometry; `adi-prep bag`).",
+)
 def synth(
     out: Path,
     frames: int,
@@ -103,6 +111,7 @@ def synth(
     cityscapes: bool,
     city_frames: int,
     city_scale: float,
+    bags: str | None,
 ) -> None:
     """Synthesise a KITTI-format drive with true poses, IMU biases and road masks; print its path last.
 
@@ -127,6 +136,7 @@ def synth(
             raise click.ClickException(str(exc)) from exc
         click.echo(str(city_root))
         return
+    bag_kinds = _bag_kinds(bags)
     cfg = DriveConfig(
         frames=frames,
         seed=seed,
@@ -160,6 +170,38 @@ def synth(
             click.echo(f"road set: {road_root} (mapping: {road_root / 'road_mapping.txt'})")
         with click.progressbar(length=frames, label=f"drive {drive_number:04d}", file=sys.stderr) as bar:
             drive = synth_drive(out, cfg, progress=bar.update)
+        for bag in _write_bags(drive, out / "bags", bag_kinds):
+            click.echo(f"bag: {bag}")
     except (SynthError, MotionError, KittiFormatError, OSError) as exc:
         raise click.ClickException(str(exc)) from exc
     click.echo(str(drive))
+
+
+def _bag_kinds(kinds: str | None) -> list[str]:
+    """The storage kinds of --bags (comma-separated; None: none)."""
+    from adi_prep.synth.ros_bag import BAG_KINDS
+
+    wanted = [k.strip() for k in kinds.split(",")] if kinds else []
+    bad = [k for k in wanted if k not in BAG_KINDS]
+    if bad:
+        raise click.BadParameter(f"{', '.join(bad)}: not one of {', '.join(BAG_KINDS)}", param_hint="--bags")
+    return wanted
+
+
+def _write_bags(drive: Path, folder: Path, wanted: list[str]) -> list[Path]:
+    """The drive as the bags of the kinds wanted, replacing those there."""
+    import shutil
+
+    from adi_prep.synth.drive_bag import write_drive_bag
+
+    if not wanted:
+        return []
+    folder.mkdir(parents=True, exist_ok=True)
+    out = []
+    for kind in wanted:
+        path = folder / (f"{drive.name}.bag" if kind == "ros1" else f"{drive.name}_{kind}")
+        if path.is_dir():
+            shutil.rmtree(path)
+        path.unlink(missing_ok=True) if path.is_file() else None
+        out.append(write_drive_bag(drive, path, kind))
+    return out

@@ -256,6 +256,8 @@ def read_tf_static(path: str | Path, topic: str = TF_STATIC_TOPIC) -> list[Stati
     repeat it, the last one counts."""
     with open_bag(path) as reader:
         conns = [c for c in reader.connections if c.topic == topic]
+        if not conns:  # (rosbags reads every topic for an empty connection list)
+            return []
         out: dict[tuple[str, str], StaticTransform] = {}
         for i, (conn, _, raw) in enumerate(_messages(reader, path, conns)):
             try:
