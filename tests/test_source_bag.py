@@ -97,6 +97,20 @@ def test_a_bag_of_the_synthetic_drive_gives_the_kitti_drives_cache(world: dict, 
     assert np.nanmax(np.abs(a["normals"].astype(float) - b["normals"].astype(float))) < 1e-2
 
 
+def test_the_three_storages_give_the_same_cache(world: dict) -> None:
+    caches = {}
+    for kind in KINDS:
+        out = world["root"] / f"same_{kind}.h5"
+        run_input(str(world["bags"][kind]), str(out), PrepConfig(pose_source="odometry"), kind="bag")
+        caches[kind] = _datasets(out)
+    a = caches["ros1"]
+    for kind in KINDS[1:]:
+        b = caches[kind]
+        assert set(a) == set(b)
+        differ = {n for n in a if not np.array_equal(a[n], b[n], equal_nan=a[n].dtype.kind == "f")}
+        assert differ == {"sources"}, (kind, differ)
+
+
 def test_the_bag_source_reports_topics_pairing_and_camera(world: dict) -> None:
     src = open_source(world["bags"]["mcap"])
     lay = BagLayout()
