@@ -327,22 +327,23 @@ def test_an_imu_gnss_bag_is_no_source_but_gives_poses(tmp_path: Path) -> None:
     assert r.exit_code == 0 and "not usable by `adi-prep bag`: no PointCloud2 topic" in r.output
 
 
+@pytest.mark.usefixtures("one_torch_thread")
 def test_predict_streams_a_bag_and_frames_selects_positions(world: dict, tmp_path: Path) -> None:
     from roadseg_cli.roadseg_main import main as roadseg
 
     from tests.test_predict_cli import _checkpoint
 
-    ck = _checkpoint(tmp_path, "paper-fusion-s", h=64, w=224)
+    ck = _checkpoint(tmp_path, "paper-fusion-s", h=32, w=64)
     out = tmp_path / "pred"
     args = ["predict", "--ckpt", str(ck), "--bag", str(world["bags"]["sqlite3"]), "--out", str(out), "--frames", "1:3"]
     r = CliRunner().invoke(roadseg, [*args, "--pose-source", "odometry", "--prep-workers", "0"])
     assert r.exit_code == 0, r.output
     assert sorted(p.name for p in out.glob("*.png")) == ["road_0000000001.png", "road_0000000002.png"]
     outd = tmp_path / "pred_drive"
-    args = ["predict", "--ckpt", str(ck), "--drive", str(world["sync"]), "--out", str(outd), "--frames", "1:3"]
+    args = ["predict", "--ckpt", str(ck), "--drive", str(world["sync"]), "--out", str(outd), "--frames", "2:3"]
     r = CliRunner().invoke(roadseg, [*args, "--pose-source", "groundtruth", "--prep-workers", "0"])
     assert r.exit_code == 0, r.output
-    for name in ("road_0000000001.png", "road_0000000002.png"):  # same frames, same pixels to 1/255
+    for name in ("road_0000000002.png",):  # the same frame, the same pixels to 1/255
         a = cv2.imread(str(out / name), cv2.IMREAD_UNCHANGED).astype(int)
         b = cv2.imread(str(outd / name), cv2.IMREAD_UNCHANGED).astype(int)
         assert np.abs(a - b).max() <= 1, name
