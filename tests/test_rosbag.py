@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from adi_prep.synth import ros_bag as W
 from adi_prep.readers.errors import InputFormatError, KittiFormatError
 from adi_prep.readers.ros_messages import decode_image
 from adi_prep.readers.rosbag import (
@@ -19,6 +18,7 @@ from adi_prep.readers.rosbag import (
     read_point_clouds,
     read_topic,
 )
+from adi_prep.synth import ros_bag as W
 
 
 @pytest.fixture(scope="module")

@@ -56,7 +56,11 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> dict:
     bags = {k: write_drive_bag(sync, _bag_path(root, k), k) for k in KINDS}
     ref = root / "kitti.h5"
     run_input(str(sync), str(ref), PrepConfig(pose_source="groundtruth"), kind="kitti")
-    return {"root": root, "sync": sync, "bags": bags, "ref": ref}
+    caches = {}
+    for k in KINDS:  # `adi-prep bag` itself runs in the tests of bad bags and of --calib
+        caches[k] = root / f"{k}.h5"
+        run_input(str(bags[k]), str(caches[k]), PrepConfig(pose_source="odometry"), kind="bag")
+    return {"root": root, "sync": sync, "bags": bags, "ref": ref, "caches": caches}
 
 
 def _datasets(path: Path) -> dict[str, np.ndarray]:
@@ -68,11 +72,7 @@ def _datasets(path: Path) -> dict[str, np.ndarray]:
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_a_bag_of_the_synthetic_drive_gives_the_kitti_drives_cache(world: dict, kind: str) -> None:
-    out = world["root"] / f"{kind}.h5"
-    r = CliRunner().invoke(
-        adi_prep, ["bag", "--bag", str(world["bags"][kind]), "--out", str(out), "--pose-source", "odometry"]
-    )
-    assert r.exit_code == 0, r.output
+    out = world["caches"][kind]
     a, b = _datasets(world["ref"]), _datasets(out)
     assert set(a) == set(b)
     differ = {
@@ -98,14 +98,9 @@ def test_a_bag_of_the_synthetic_drive_gives_the_kitti_drives_cache(world: dict, 
 
 
 def test_the_three_storages_give_the_same_cache(world: dict) -> None:
-    caches = {}
-    for kind in KINDS:
-        out = world["root"] / f"same_{kind}.h5"
-        run_input(str(world["bags"][kind]), str(out), PrepConfig(pose_source="odometry"), kind="bag")
-        caches[kind] = _datasets(out)
-    a = caches["ros1"]
+    a = _datasets(world["caches"]["ros1"])
     for kind in KINDS[1:]:
-        b = caches[kind]
+        b = _datasets(world["caches"][kind])
         assert set(a) == set(b)
         differ = {n for n in a if not np.array_equal(a[n], b[n], equal_nan=a[n].dtype.kind == "f")}
         assert differ == {"sources"}, (kind, differ)
