@@ -34,8 +34,8 @@ def _adi_parameter_options() -> list[Callable]:
             type=click.Choice(POSE_SOURCES),
             default="smoother",
             show_default=True,
-            help="Poses registering t-1, t-2 into frame t: INS/GNSS smoother, filter, the OXTS solution, or "
-            "the synthetic drives' groundtruth/poses_imu.txt.",
+            help="Poses registering t-1, t-2 into frame t: INS/GNSS smoother, filter, the OXTS solution, "
+            "the synthetic drives' groundtruth/poses_imu.txt, or a bag's Odometry topic.",
         ),
         click.option(
             "--window", default=f"{d.window_h}x{d.window_w}", show_default=True, help="ADI window HxW in pixels (odd)."

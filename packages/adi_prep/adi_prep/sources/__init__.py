@@ -3,5 +3,5 @@ protocol (``protocol.Source`` and its ``FrameReader``), found by name or by dete
 
 Modules: ``record`` (CameraRecord, FrameRef, GivenPoses, InsSolution, ImuGnss, NavigationRecords), ``protocol``,
 ``registry`` (SourceKind, register_source, open_source), ``poses`` (scan_poses: the navigation records -> poses
-at the scan times), and one module per kind (``kitti_raw``).  Import names from the module that defines them.
+at the scan times), and one module per kind (``kitti_raw``, ``bag``).  Import names from the module that defines them.
 """
