@@ -59,7 +59,7 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> dict:
     caches = {}
     for k in KINDS:  # `adi-prep bag` itself runs in the tests of bad bags and of --calib
         caches[k] = root / f"{k}.h5"
-        run_input(str(bags[k]), str(caches[k]), PrepConfig(pose_source="odometry"), kind="bag")
+        run_input(str(bags[k]), str(caches[k]), PrepConfig(pose_source="given"), kind="bag")
     return {"root": root, "sync": sync, "bags": bags, "ref": ref, "caches": caches}
 
 
@@ -120,7 +120,7 @@ def test_the_bag_source_reports_topics_pairing_and_camera(world: dict) -> None:
     np.testing.assert_allclose(cam.T_cam_lidar, kitti.R_rect @ kitti.T_cam_lidar, rtol=0, atol=1e-7)
     nav = src.navigation()
     assert nav.imu_gnss is not None and len(nav.imu_gnss.t_imu_ns) > 10 * N_FRAMES  # 100 Hz beside 10 Hz scans
-    np.testing.assert_allclose(nav.imu_gnss.lever_arm_b, lay.receiver.lever_arm_b, atol=1e-12)
+    np.testing.assert_allclose(nav.imu_gnss.lever_arm_m, lay.gnss_lever_arm_m, atol=1e-12)
     r = CliRunner().invoke(adi_prep, ["inspect", str(world["bags"]["ros1"])])
     assert r.exit_code == 0, r.output
     assert "pairing: 4 of 4 scans paired" in r.output and "extrinsics from /tf_static" in r.output
@@ -246,9 +246,7 @@ def _small_bag(path: Path, kind: str, *, clouds=None, info: bool = True, tf: boo
 
 
 def _bag_cmd(bag: Path, out: Path, *more: str):
-    return CliRunner().invoke(
-        adi_prep, ["bag", "--bag", str(bag), "--out", str(out), "--pose-source", "odometry", *more]
-    )
+    return CliRunner().invoke(adi_prep, ["bag", "--bag", str(bag), "--out", str(out), "--pose-source", "given", *more])
 
 
 def test_bad_bags_give_an_error_naming_the_bag_or_topic(tmp_path: Path) -> None:
@@ -331,7 +329,7 @@ def test_predict_streams_a_bag_and_frames_selects_positions(world: dict, tmp_pat
     ck = _checkpoint(tmp_path, "paper-fusion-s", h=32, w=64)
     out = tmp_path / "pred"
     args = ["predict", "--ckpt", str(ck), "--bag", str(world["bags"]["sqlite3"]), "--out", str(out), "--frames", "1:3"]
-    r = CliRunner().invoke(roadseg, [*args, "--pose-source", "odometry", "--prep-workers", "0"])
+    r = CliRunner().invoke(roadseg, [*args, "--pose-source", "given", "--prep-workers", "0"])
     assert r.exit_code == 0, r.output
     assert sorted(p.name for p in out.glob("*.png")) == ["road_0000000001.png", "road_0000000002.png"]
     outd = tmp_path / "pred_drive"

@@ -24,7 +24,7 @@ def bag_source_options(f: Callable) -> Callable:
         "camera_info": "CameraInfo topic of the camera",
         "imu": "Imu topic (raw IMU for the filter / smoother)",
         "gnss": "NavSatFix topic (GNSS fixes for the filter / smoother)",
-        "odometry": "Odometry topic (pose source 'odometry')",
+        "odometry": "Odometry topic (pose source 'given')",
     }
     opts = [
         click.option(
@@ -83,7 +83,7 @@ def bag(bag_path: Path, out: Path, frames: str | None, deskew: bool, **opts: Any
 
     Frames are the LiDAR topic's clouds, each with the camera image nearest in time (`adi-prep inspect BAG`
     shows the topics and the pairing). Poses: --pose-source smoother / filter from the Imu and NavSatFix
-    topics, or odometry from an Odometry topic. --timestamp-fallback does not apply to bags.
+    topics, or given from an Odometry topic. --timestamp-fallback does not apply to bags.
     """
     from adi_prep.cache.source_run import run_input
 

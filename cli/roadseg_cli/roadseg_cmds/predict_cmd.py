@@ -17,7 +17,7 @@ from roadseg_cli.adi_prep_cmds.bag_cmd import bag_options_of, bag_source_options
 from roadseg_cli.options import check_output, click_progress, run_lock
 
 #: the pose sources of adi_prep.cache.jobs.POSE_SOURCES (written out: importing adi_prep at start-up is slow)
-POSE_SOURCES = ("smoother", "filter", "oxts", "groundtruth", "odometry")
+POSE_SOURCES = ("smoother", "filter", "oxts", "groundtruth", "given")
 
 __all__ = ["depth_png", "output_name", "predict"]
 

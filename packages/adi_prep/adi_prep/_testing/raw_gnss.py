@@ -11,10 +11,10 @@ import numpy as np
 
 from adi_prep.navigation.frames import D_FLU_FRD
 from adi_prep.navigation.gnss_ins import GnssFixes, ImuSamples
-from adi_prep.synth.gnss_receiver import ReceiverConfig, antenna_fixes
 from adi_prep.synth.layout import LayoutConfig, make_layout
 from adi_prep.synth.motion import MotionResult, simulate_motion
 from adi_prep.synth.motion_config import MotionConfig
+from adi_prep.synth.rig_writer import antenna_fixes
 
 NS = 1_000_000_000
 
@@ -55,9 +55,11 @@ def raw_gnss_drive(
     lla = m.true_lla_100hz[first]
     pos = np.stack([np.radians(lla[:, 0]), np.radians(lla[:, 1]), lla[:, 2]], -1)
     C = m.true_C_b_n_100hz[first]
-    rc = ReceiverConfig(gnss_rate_hz, gnss_sigma_neu, lever_arm_b, outage)
-    fx = antenna_fixes(t, pos, C, cfg.imu_rate_hz, rc, seed)
+    step = max(int(round(cfg.imu_rate_hz / gnss_rate_hz)), 1)
+    idx = np.arange(step, len(t), step)
+    if outage is not None:
+        idx = idx[(t[idx] < outage[0]) | (t[idx] > outage[1])]
     lever = np.asarray(lever_arm_b, dtype=float)
-    return RawGnssDrive(
-        ImuSamples(t, f_b, w_b), GnssFixes(t[fx.index], fx.pos, fx.cov_neu), t, pos, C, lever, outage, m
-    )
+    ant = antenna_fixes(pos[idx], C[idx], lever, gnss_sigma_neu, np.random.default_rng([seed, 17]))
+    cov = np.broadcast_to(np.diag(np.square(gnss_sigma_neu)), (len(idx), 3, 3)).copy()
+    return RawGnssDrive(ImuSamples(t, f_b, w_b), GnssFixes(t[idx], ant, cov), t, pos, C, lever, outage, m)

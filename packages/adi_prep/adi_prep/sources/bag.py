@@ -9,7 +9,7 @@ clouds are the frames, each paired with the camera image nearest in time within 
   Imu's frame, the GNSS antenna's lever arm), or a rig calibration (``calib``: readers.rig_calib) where the bag
   has none;
 - navigation: Imu + NavSatFix -> ImuGnss (the loosely coupled filter and smoother); nav_msgs/Odometry -> the
-  given poses 'odometry' (the pose of its child frame, moved to the IMU's frame through /tf_static).
+  given poses, pose source 'given' (the pose of its child frame, moved to the IMU's frame through /tf_static).
 
 Frame ids are the clouds' positions on the LiDAR topic (%010d); the reader's keys are '<role>:<position>'.
 """
@@ -203,6 +203,12 @@ class BagFiles:
         msg, where = self._message(key)
         return decode_point_cloud(msg, where).points
 
+    def read_point_times(self, key: str) -> np.ndarray | None:
+        """Each point's time from the cloud's stamp (s) where the driver wrote a time field (readers.ros_messages)."""
+        msg, where = self._message(key)
+        times = decode_point_cloud(msg, where).point_times
+        return None if times is None else np.asarray(times, np.float64)
+
     def read_image(self, key: str) -> np.ndarray:
         """The image as RGB, undistorted and rectified with the CameraInfo model."""
         msg, where = self._message(key)
@@ -252,13 +258,17 @@ class BagSource:
         gnss_topic: str | None = None,
         odometry_topic: str | None = None,
         calib: str | Path | None = None,
-        pair_tolerance_ms: float = PAIR_TOLERANCE_MS,
+        pair_tolerance_ms: float | str = PAIR_TOLERANCE_MS,
     ) -> None:
         self.path = Path(path)
         self.location = str(self.path.resolve())
-        if not pair_tolerance_ms > 0:
+        try:  # a number, or its text (`adi-prep cache --option pair_tolerance_ms=20`)
+            tol = float(pair_tolerance_ms)
+        except ValueError:
+            raise ValueError(f"pair tolerance must be a number of ms, got {pair_tolerance_ms!r}") from None
+        if not tol > 0:
             raise ValueError(f"pair tolerance must be positive, got {pair_tolerance_ms} ms")
-        self.tolerance_ns = int(round(pair_tolerance_ms * 1e6))
+        self.tolerance_ns = int(round(tol * 1e6))
         self.calib_path = None if calib is None else Path(calib)
         requested = {
             "lidar_topic": lidar_topic,
@@ -396,10 +406,10 @@ class BagSource:
         return [] if topic is None else read_odometry(self.path, topic)
 
     def navigation(self) -> NavigationRecords:
-        """Odometry as the given poses 'odometry'; Imu + NavSatFix as a raw IMU and GNSS."""
+        """Odometry as the given poses ('given'); Imu + NavSatFix as a raw IMU and GNSS."""
         nav = NavigationRecords()
         if self._odometry:
-            nav.given["odometry"] = self._odometry_poses()
+            nav.given["given"] = self._odometry_poses()
         if self.used["imu"] is not None and self.used["gnss"] is not None:
             nav.imu_gnss = self._imu_gnss()
         return nav
@@ -416,25 +426,25 @@ class BagSource:
                 f"no transform between its child frame {child!r} and the IMU frame {imu!r} in /tf_static",
             )
         T = np.stack([pose_matrix(o.position, o.orientation) for o in odo]) @ T_child_imu
-        return GivenPoses(np.array([o.t_ns for o in odo], np.int64), T, "odometry")
+        return GivenPoses(np.array([o.t_ns for o in odo], np.int64), T, "given")
 
     def _imu_gnss(self) -> ImuGnss:
-        """The Imu and NavSatFix topics, the antenna's lever arm from /tf_static (FLU -> FRD; zero without)."""
+        """The Imu and NavSatFix topics, the antenna's lever arm (IMU axes) from /tf_static (zero without)."""
         imu, gnss = read_imu(self.path, self._topic("imu")), read_gnss(self.path, self._topic("gnss"))
         T = transform_between(self.transforms, self.frame_ids["imu"], self.frame_ids["gnss"])
-        lever = (0.0, 0.0, 0.0) if T is None else (float(T[0, 3]), -float(T[1, 3]), -float(T[2, 3]))
+        lever = (0.0, 0.0, 0.0) if T is None else (float(T[0, 3]), float(T[1, 3]), float(T[2, 3]))
         return ImuGnss(
-            imu.t_ns,
-            imu.gyro,
-            imu.accel,
-            gnss.t_ns,
-            gnss.lat_deg,
-            gnss.lon_deg,
-            gnss.alt_m,
-            gnss.cov_enu,
-            gnss.status,
-            f"{self.path} {self.used['imu']} + {self.used['gnss']}",
-            lever,
+            t_imu_ns=imu.t_ns,
+            gyro=imu.gyro,
+            accel=imu.accel,
+            t_fix_ns=gnss.t_ns,
+            lat_deg=gnss.lat_deg,
+            lon_deg=gnss.lon_deg,
+            alt_m=gnss.alt_m,
+            cov_enu=gnss.cov_enu,
+            status=gnss.status,
+            lever_arm_m=lever,
+            name=f"{self.path} {self.used['imu']} + {self.used['gnss']}",
         )
 
     def reader(self) -> BagFiles:

@@ -9,15 +9,15 @@ pinhole = P_rect_02[:, :3], D = 0, R = I, P = P_rect_02, in the frame 'camera_re
 (KITTI's images are rectified already; ROS's stereo convention keeps camera 2's baseline in P[0, 3]).
 
 The IMU is the drive's own 100 Hz IMU (the OXTS extract's ax..wz: the motion's IMU grade with its biases); the
-fixes come from the re-simulated true motion (synth.drive.drive_motion with the drive's synth.json) through
-synth.gnss_receiver, with the lever arm published as the frame 'gnss_link'.
+fixes come from the re-simulated true motion (synth.drive.drive_motion with the drive's synth.json), made as the
+synthetic rig folder's (synth.rig_writer), with the lever arm published as the frame 'gnss_link'.
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +28,7 @@ from adi_prep.readers.velodyne import read_velodyne_bin
 from adi_prep.sources.kitti_raw import KittiRawSource
 from adi_prep.synth import ros_bag as W
 from adi_prep.synth.drive import DriveConfig, SynthError, drive_motion
-from adi_prep.synth.gnss_receiver import ReceiverConfig, antenna_fixes
+from adi_prep.synth.rig_writer import GNSS_LEVER_ARM_M, GNSS_RATE_HZ, GNSS_SIGMA_NEU, antenna_fixes
 
 #: ENU <- NEU axis swap (north and east exchanged) of the receiver's covariances (NavSatFix wants ENU, REP 145)
 _NEU_TO_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
@@ -50,7 +50,9 @@ class BagLayout:
     imu_frame: str = "imu_link"
     gnss_frame: str = "gnss_link"
     world_frame: str = "world"
-    receiver: ReceiverConfig = field(default_factory=ReceiverConfig)
+    gnss_rate_hz: float = GNSS_RATE_HZ  # the receiver as the synthetic rig folder's (synth.rig_writer)
+    gnss_sigma_neu: tuple[float, float, float] = GNSS_SIGMA_NEU
+    gnss_lever_arm_m: tuple[float, float, float] = GNSS_LEVER_ARM_M  # IMU -> antenna, IMU axes (x fwd, y left, z up)
 
 
 def _drive_config(sync_dir: Path) -> DriveConfig:
@@ -68,7 +70,7 @@ def _static(layout: BagLayout, src: KittiRawSource) -> list[tuple[str, str, np.n
     """/tf_static: camera_rect -> velo_link -> imu_link -> gnss_link (each T_parent_child as the pipeline uses it)."""
     cam = src.camera()
     T_lever = np.eye(4)
-    T_lever[:3, 3] = np.asarray(layout.receiver.lever_arm_b) * np.array([1.0, -1.0, -1.0])  # FRD -> FLU
+    T_lever[:3, 3] = layout.gnss_lever_arm_m
     return [
         (layout.camera_frame, layout.lidar_frame, cam.R_rect @ cam.T_cam_lidar),
         (layout.lidar_frame, layout.imu_frame, np.asarray(cam.T_lidar_imu)),
@@ -101,7 +103,7 @@ def _sensor_messages(ts, layout: BagLayout, src: KittiRawSource) -> Iterator[W.B
 
 def _navigation_messages(ts, layout: BagLayout, cfg: DriveConfig, src: KittiRawSource) -> Iterator[W.BagMessage]:
     """The 100 Hz IMU (FLU, no orientation) and the receiver's fixes of the re-simulated motion."""
-    motion = drive_motion(cfg)[2]
+    motion = drive_motion(cfg)
     if not np.array_equal(motion.scan_times_ns, src.times.ns):
         raise SynthError(f"{src.location}: its scan times are not those of its synth.json's motion")
     t_ns, first = np.unique(motion.times_100hz_ns, return_index=True)  # one sample per IMU epoch
@@ -112,16 +114,17 @@ def _navigation_messages(ts, layout: BagLayout, cfg: DriveConfig, src: KittiRawS
         yield W.BagMessage(
             layout.imu, "sensor_msgs/msg/Imu", int(t), W.imu(ts, int(t), layout.imu_frame, gyro[k], accel[k])
         )
-    lla = motion.true_lla_100hz[first]
+    step = max(int(round(motion.config.imu_rate_hz / layout.gnss_rate_hz)), 1)
+    idx = first[np.arange(step, len(first), step)]  # as synth.rig_writer's gnss.csv
+    lla = motion.true_lla_100hz[idx]
     pos = np.stack([np.radians(lla[:, 0]), np.radians(lla[:, 1]), lla[:, 2]], -1)
-    t = (t_ns - t_ns[0]) / 1e9
-    fx = antenna_fixes(t, pos, motion.true_C_b_n_100hz[first], motion.config.imu_rate_hz, layout.receiver, cfg.seed)
-    for i, p, c in zip(fx.index, fx.pos, fx.cov_neu, strict=True):
-        ti = int(t_ns[i])
-        msg = W.nav_sat_fix(
-            ts, ti, layout.gnss_frame, np.degrees(p[0]), np.degrees(p[1]), p[2], _NEU_TO_ENU @ c @ _NEU_TO_ENU.T
-        )
-        yield W.BagMessage(layout.gnss, "sensor_msgs/msg/NavSatFix", ti, msg)
+    x, y, z = layout.gnss_lever_arm_m
+    rng = np.random.default_rng([cfg.seed, 17])
+    fix = antenna_fixes(pos, motion.true_C_b_n_100hz[idx], np.array([x, -y, -z]), layout.gnss_sigma_neu, rng)
+    cov = _NEU_TO_ENU @ np.diag(np.square(layout.gnss_sigma_neu)) @ _NEU_TO_ENU.T
+    for ti, p in zip(motion.times_100hz_ns[idx], fix, strict=True):
+        msg = W.nav_sat_fix(ts, int(ti), layout.gnss_frame, np.degrees(p[0]), np.degrees(p[1]), p[2], cov)
+        yield W.BagMessage(layout.gnss, "sensor_msgs/msg/NavSatFix", int(ti), msg)
 
 
 def write_drive_bag(sync_dir: str | Path, out: str | Path, kind: str, layout: BagLayout = BagLayout()) -> Path:
