@@ -2,6 +2,7 @@
 
 from roadseg_cli.adi_prep_cmds import (
     align_check_cmd,
+    bag_cmd,
     calib_cmd,
     cityscapes_cmd,
     export_png_cmd,
@@ -26,6 +27,7 @@ main = command_group(
         poses_fleet_cmd.poses_fleet,
         align_check_cmd.align_check,
         kitti_cmd.kitti,
+        bag_cmd.bag,
         rig_cmd.rig,
         source_cmd.cache,
         source_cmd.sources,

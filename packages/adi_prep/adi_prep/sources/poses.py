@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from adi_prep.navigation.epochs import NavigationError
 from adi_prep.navigation.ins_gnss import NavConfig
 from adi_prep.navigation.poses import MAX_EXTRAPOLATION_S, estimate_scan_poses, interpolate_poses, poses_from_run
 from adi_prep.readers.errors import InputFormatError
@@ -40,7 +41,10 @@ def _imu_gnss_poses(rec: ImuGnss, t_scans_ns: np.ndarray, pose_source: str) -> t
     fixes, notes = fixes_from_ros(rec.t_fix_ns, rec.lat_deg, rec.lon_deg, rec.alt_m, rec.cov_enu, rec.status, t0)
     x, y, z = (float(v) for v in rec.lever_arm_m)
     cfg = GnssInsConfig(lever_arm_b=(x, -y, -z))  # the IMU's forward-left-up axes -> the filter's FRD body axes
-    run = run_gnss_ins(imu_from_ros(rec.t_imu_ns, rec.gyro, rec.accel, t0), fixes, cfg, rec.name)
+    try:
+        run = run_gnss_ins(imu_from_ros(rec.t_imu_ns, rec.gyro, rec.accel, t0), fixes, cfg, rec.name)
+    except NavigationError as exc:  # e.g. a track too short to align the heading: the input's problem
+        raise InputFormatError(rec.name, str(exc)) from None
     res = poses_from_run(run, (np.asarray(t_scans_ns, dtype=np.int64) - t0) / 1e9, pose_source, t0_ns=t0)
     return res.T_world_imu, notes + list(res.problems)
 

@@ -21,6 +21,7 @@ from adi_prep.sources.protocol import Source
 BUILTIN: dict[str, str] = {
     "kitti": "adi_prep.sources.kitti_raw",
     "rig": "adi_prep.sources.rig",
+    "bag": "adi_prep.sources.bag",
 }
 ENTRY_POINT_GROUP = "adi_prep.sources"
 
