@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import click
 
-from roadseg_cli.adi_prep_cmds.kitti_cmd import adi_options, cache_job, run_and_report
-from roadseg_cli.options import POSITIVE, check_output
+from roadseg_cli.adi_prep_cmds.kitti_cmd import adi_options, run_sequence_cache, sequence_cache_options
+from roadseg_cli.options import POSITIVE
 
 #: the topic options (role -> flag), in --help order
 TOPIC_ROLES = ("lidar", "camera", "camera_info", "imu", "gnss", "odometry")
@@ -68,13 +67,9 @@ def bag_options_of(opts: dict[str, Any]) -> dict[str, Any]:
     required=True,
     help="A ROS 1 .bag, a ROS 2 bag folder (sqlite3 or MCAP) or an .mcap file.",
 )
-@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="Cache file (.h5).")
-@click.option("--frames", default=None, metavar="A:B", help="Frame positions A..B-1 (Python slice; default all).")
-@click.option(
-    "--deskew/--no-deskew",
-    default=False,
-    show_default=True,
-    help="Motion-compensate every scan to its stamp with the bag's poses (recorded in the cache's params).",
+@sequence_cache_options(
+    "Motion-compensate every scan to its stamp with the bag's poses (the clouds' own point times where they have "
+    "them; recorded in the cache's params)."
 )
 @bag_source_options
 @adi_options
@@ -85,19 +80,5 @@ def bag(bag_path: Path, out: Path, frames: str | None, deskew: bool, **opts: Any
     shows the topics and the pairing). Poses: --pose-source smoother / filter from the Imu and NavSatFix
     topics, or given from an Odometry topic. --timestamp-fallback does not apply to bags.
     """
-    from adi_prep.cache.source_run import run_input
-
-    check_output(out)
     source_options = bag_options_of(opts)
-    config, options = cache_job(opts)
-    config = dataclasses.replace(config, deskew=deskew)
-    run_and_report(
-        run_input,
-        out,
-        path=bag_path,
-        kind="bag",
-        config=config,
-        frames=frames,
-        options=options,
-        source_options=source_options,
-    )
+    run_sequence_cache(bag_path, "bag", out, frames, deskew, opts, source_options)

@@ -189,6 +189,50 @@ def run_and_report(fn: Callable, out: Path, **kwargs) -> None:
     click.echo(summary.text())
 
 
+def sequence_cache_options(deskew_help: str) -> Callable[[Callable], Callable]:
+    """--out, --frames and --deskew of the commands that turn one sequence (a drive, a rig folder, a bag, any
+    registered input) into a cache."""
+
+    def add(f: Callable) -> Callable:
+        for opt in reversed(
+            [
+                click.option(
+                    "--out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="Cache file (.h5)."
+                ),
+                click.option(
+                    "--frames", default=None, metavar="A:B", help="Frame positions A..B-1 (Python slice; default all)."
+                ),
+                click.option("--deskew/--no-deskew", default=False, show_default=True, help=deskew_help),
+            ]
+        ):
+            f = opt(f)
+        return f
+
+    return add
+
+
+def run_sequence_cache(
+    path: Path, kind: str, out: Path, frames: str | None, deskew: bool, opts: dict[str, Any], source_options: dict
+) -> None:
+    """One input of a registered kind into the cache OUT (source_run.run_input), errors and interruption
+    reported as the cache commands do."""
+    from adi_prep.cache.source_run import run_input
+
+    check_output(out)
+    config, options = cache_job(opts)
+    config = dataclasses.replace(config, deskew=deskew)
+    run_and_report(
+        run_input,
+        out,
+        path=path,
+        kind=kind,
+        config=config,
+        frames=frames,
+        options=options,
+        source_options=source_options,
+    )
+
+
 @click.command("kitti")
 @click.option(
     "--drive",
@@ -196,14 +240,9 @@ def run_and_report(fn: Callable, out: Path, **kwargs) -> None:
     required=True,
     help="Raw drive folder (…/<date>/<date>_drive_NNNN_sync, calibration files in its parent).",
 )
-@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="Cache file (.h5).")
-@click.option("--frames", default=None, metavar="A:B", help="Frame positions A..B-1 (Python slice; default all).")
-@click.option(
-    "--deskew/--no-deskew",
-    default=False,
-    show_default=True,
-    help="Motion-compensate every scan to its trigger time with the drive's poses (recorded in the cache's "
-    "params; predict --drive applies the model's setting). Measured in docs/alignment.md.",
+@sequence_cache_options(
+    "Motion-compensate every scan to its trigger time with the drive's poses (recorded in the cache's "
+    "params; predict --drive applies the model's setting). Measured in docs/alignment.md."
 )
 @adi_options
 def kitti(drive: Path, out: Path, frames: str | None, deskew: bool, **cache_opts: Any) -> None:
@@ -213,12 +252,5 @@ def kitti(drive: Path, out: Path, frames: str | None, deskew: bool, **cache_opts
     rerunning the same command (written frames are skipped).  Labels come from groundtruth/road_mask of
     synthetic drives (255 = not evaluated elsewhere).
     """
-    from adi_prep.cache.source_run import run_input
-
-    check_output(out)
-    config, options = cache_job(cache_opts)
-    config = dataclasses.replace(config, deskew=deskew)
-    fallback = {"timestamp_fallback": config.timestamp_fallback}
-    run_and_report(
-        run_input, out, path=drive, kind="kitti", config=config, frames=frames, options=options, source_options=fallback
-    )
+    fallback = {"timestamp_fallback": cache_opts["timestamp_fallback"]}
+    run_sequence_cache(drive, "kitti", out, frames, deskew, cache_opts, fallback)

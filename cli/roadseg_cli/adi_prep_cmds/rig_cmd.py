@@ -3,15 +3,14 @@ training/inference cache, as `adi-prep kitti` does for a KITTI drive."""
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 from typing import Any
 
 import click
 from click.core import ParameterSource
 
-from roadseg_cli.adi_prep_cmds.kitti_cmd import adi_options, cache_job, run_and_report
-from roadseg_cli.options import POSITIVE, check_output
+from roadseg_cli.adi_prep_cmds.kitti_cmd import adi_options, run_sequence_cache, sequence_cache_options
+from roadseg_cli.options import POSITIVE
 
 
 def _default_pose_source(root: Path) -> str:
@@ -27,21 +26,13 @@ def _default_pose_source(root: Path) -> str:
     help="Rig folder: rig.yaml, scans/<t_ns>.bin|pcd|ply, images/<t_ns>.png|jpg, optional labels/, poses.txt, "
     "imu.csv + gnss.csv.",
 )
-@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="Cache file (.h5).")
-@click.option("--frames", default=None, metavar="A:B", help="Frame positions A..B-1 (Python slice; default all).")
+@sequence_cache_options("Motion-compensate every scan to its stamp with the rig's poses (as `kitti --deskew`).")
 @click.option(
-    "--pair-tolerance",
-    "pair_tolerance_ms",
+    "--pair-tolerance-ms",
     type=POSITIVE,
     default=20.0,
     show_default=True,
     help="Largest time between a scan and its image (ms); a scan without an image that close is an error.",
-)
-@click.option(
-    "--deskew/--no-deskew",
-    default=False,
-    show_default=True,
-    help="Motion-compensate every scan to its stamp with the rig's poses (as `kitti --deskew`).",
 )
 @adi_options
 def rig(root: Path, out: Path, frames: str | None, pair_tolerance_ms: float, deskew: bool, **cache_opts: Any) -> None:
@@ -51,20 +42,6 @@ def rig(root: Path, out: Path, frames: str | None, pair_tolerance_ms: float, des
     RTS smoother on imu.csv + gnss.csv. Without --pose-source: given when the folder has a poses.txt, else
     smoother. Scans are paired with the images nearest in time (reported in the cache's params).
     """
-    from adi_prep.cache.source_run import run_input
-
-    check_output(out)
     if click.get_current_context().get_parameter_source("pose_source") == ParameterSource.DEFAULT:
         cache_opts["pose_source"] = _default_pose_source(root)
-    config, options = cache_job(cache_opts)
-    config = dataclasses.replace(config, deskew=deskew)
-    run_and_report(
-        run_input,
-        out,
-        path=root,
-        kind="rig",
-        config=config,
-        frames=frames,
-        options=options,
-        source_options={"pair_tolerance_ms": pair_tolerance_ms},
-    )
+    run_sequence_cache(root, "rig", out, frames, deskew, cache_opts, {"pair_tolerance_ms": pair_tolerance_ms})

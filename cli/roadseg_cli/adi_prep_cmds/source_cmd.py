@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import dataclasses
 import importlib
 from pathlib import Path
 from typing import Any
 
 import click
 
-from roadseg_cli.adi_prep_cmds.kitti_cmd import adi_options, cache_job, run_and_report
-from roadseg_cli.options import check_output
+from roadseg_cli.adi_prep_cmds.kitti_cmd import adi_options, run_sequence_cache, sequence_cache_options
 
 
 def load_plugins(modules: tuple[str, ...]) -> None:
@@ -53,8 +51,7 @@ def _kind(path: Path, kind: str | None):
     help="The input: a folder or file of any registered source kind (`adi-prep sources` lists them).",
 )
 @click.option("--kind", default=None, help="Its source kind (default: detected from the path).")
-@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="Cache file (.h5).")
-@click.option("--frames", default=None, metavar="A:B", help="Frame positions A..B-1 (Python slice; default all).")
+@sequence_cache_options("Motion-compensate every scan to its stamp with the input's poses.")
 @click.option(
     "--option",
     "source_option",
@@ -69,7 +66,6 @@ def _kind(path: Path, kind: str | None):
     help="Import MODULE first: a Python module that registers its own source kinds (repeatable). Installed "
     "packages can register theirs through the 'adi_prep.sources' entry-point group instead.",
 )
-@click.option("--deskew/--no-deskew", default=False, show_default=True, help="Motion-compensate every scan.")
 @adi_options
 def cache(
     input_path: Path,
@@ -83,26 +79,12 @@ def cache(
 ) -> None:
     """Preprocess any registered input (a KITTI raw drive, a rig folder, a ROS bag, a plugin's kind) into an HDF5
     cache, like `adi-prep kitti`: RGB, 3-channel ADI, depth, normals, labels, poses; resumable (OUT.partial)."""
-    from adi_prep.cache.source_run import run_input
-
     load_plugins(plugin)
-    check_output(out)
     k = _kind(input_path, kind)
-    config, options = cache_job(cache_opts)
-    config = dataclasses.replace(config, deskew=deskew)
     opts: dict[str, Any] = parse_source_options(source_option)
     if "timestamp_fallback" in k.options and "timestamp_fallback" not in opts:
-        opts["timestamp_fallback"] = config.timestamp_fallback
-    run_and_report(
-        run_input,
-        out,
-        path=input_path,
-        kind=k.name,
-        config=config,
-        frames=frames,
-        options=options,
-        source_options=opts,
-    )
+        opts["timestamp_fallback"] = cache_opts["timestamp_fallback"]
+    run_sequence_cache(input_path, k.name, out, frames, deskew, cache_opts, opts)
 
 
 @click.command("sources")
