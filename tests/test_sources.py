@@ -291,3 +291,41 @@ def test_poses_frames_keeps_a_range_of_the_poses(drive, tmp_path):
     assert part.read_text().splitlines() == whole.read_text().splitlines()[1:3]
     bad = r.invoke(main, ["poses", "--input", str(drive), "--out", str(part), "--frames", "9:"])
     assert bad.exit_code != 0 and "selects none of the 4 poses" in bad.output
+
+
+def test_a_rotated_imu_gives_the_same_poses_once_its_mounting_is_known():
+    """The same drive's IMU mounted upside down and turned 90 degrees (samples in its own axes, the lever arm too):
+    with R_vehicle_imu the poses are the vehicle-axes run's times T_vehicle<-imu (to rounding); the mounting
+    rotation is exact, so nothing else may change."""
+    import dataclasses
+
+    from adi_prep._testing.raw_gnss import raw_gnss_drive
+    from adi_prep.sources.record import ImuGnss
+
+    d = raw_gnss_drive(20.0, seed=4)
+    flu = np.array([1.0, -1.0, -1.0])
+    t0 = 1_700_000_000_000_000_000
+    enu = np.array([[0.0, 1, 0], [1, 0, 0], [0, 0, 1]])
+    lever = d.lever_arm_b * flu
+    base = ImuGnss(
+        t0 + np.round(d.imu.t * 1e9).astype(np.int64),
+        d.imu.w_b * flu,
+        d.imu.f_b * flu,
+        t0 + np.round(d.fixes.t * 1e9).astype(np.int64),
+        np.degrees(d.fixes.pos[:, 0]),
+        np.degrees(d.fixes.pos[:, 1]),
+        d.fixes.pos[:, 2],
+        enu @ d.fixes.cov_neu @ enu.T,
+        np.zeros(len(d.fixes.t), dtype=int),
+        tuple(float(v) for v in lever),
+    )
+    R = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # vehicle <- IMU: upside down, turned 90 deg
+    mounted = dataclasses.replace(
+        base, gyro=base.gyro @ R, accel=base.accel @ R, lever_arm_m=tuple(R.T @ lever), R_vehicle_imu=R
+    )
+    t_ns = t0 + np.round(np.arange(6.0, 18.0, 0.1) * 1e9).astype(np.int64)
+    T_v, _ = scan_poses(NavigationRecords(imu_gnss=base), t_ns, "smoother", [], "/bag")
+    T_i, _ = scan_poses(NavigationRecords(imu_gnss=mounted), t_ns, "smoother", [], "/bag")
+    T_vehicle_imu = np.eye(4)
+    T_vehicle_imu[:3, :3] = R
+    np.testing.assert_allclose(T_i, T_v @ T_vehicle_imu, atol=1e-6)

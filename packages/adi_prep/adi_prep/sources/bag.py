@@ -63,7 +63,10 @@ BAG_OPTIONS = (
     "odometry_topic",
     "calib",
     "pair_tolerance_ms",
+    "vehicle_frame",
 )
+#: the vehicle's frame in /tf_static (REP 105); the IMU's mounting rotation is read against it where present
+VEHICLE_FRAME = "base_link"
 #: CameraInfo distortion models the images are undistorted with (others: an error naming the topic)
 UNDISTORT_MODELS = ("", "none", "plumb_bob", "rational_polynomial", "equidistant")
 
@@ -259,8 +262,10 @@ class BagSource:
         odometry_topic: str | None = None,
         calib: str | Path | None = None,
         pair_tolerance_ms: float | str = PAIR_TOLERANCE_MS,
+        vehicle_frame: str = VEHICLE_FRAME,
     ) -> None:
         self.path = Path(path)
+        self.vehicle_frame = vehicle_frame
         self.location = str(self.path.resolve())
         try:  # a number, or its text (`adi-prep cache --option pair_tolerance_ms=20`)
             tol = float(pair_tolerance_ms)
@@ -429,10 +434,15 @@ class BagSource:
         return GivenPoses(np.array([o.t_ns for o in odo], np.int64), T, "given")
 
     def _imu_gnss(self) -> ImuGnss:
-        """The Imu and NavSatFix topics, the antenna's lever arm (IMU axes) from /tf_static (zero without)."""
+        """The Imu and NavSatFix topics, the antenna's lever arm (IMU axes) from /tf_static (zero without), and the
+        IMU's mounting rotation against the vehicle frame where /tf_static has one (the IMU's axes otherwise)."""
         imu, gnss = read_imu(self.path, self._topic("imu")), read_gnss(self.path, self._topic("gnss"))
         T = transform_between(self.transforms, self.frame_ids["imu"], self.frame_ids["gnss"])
         lever = (0.0, 0.0, 0.0) if T is None else (float(T[0, 3]), float(T[1, 3]), float(T[2, 3]))
+        imu_frame = self.frame_ids["imu"]
+        T_vi = None
+        if imu_frame and imu_frame != self.vehicle_frame:
+            T_vi = transform_between(self.transforms, self.vehicle_frame, imu_frame)
         return ImuGnss(
             t_imu_ns=imu.t_ns,
             gyro=imu.gyro,
@@ -444,6 +454,7 @@ class BagSource:
             cov_enu=gnss.cov_enu,
             status=gnss.status,
             lever_arm_m=lever,
+            R_vehicle_imu=None if T_vi is None else T_vi[:3, :3],
             name=f"{self.path} {self.used['imu']} + {self.used['gnss']}",
         )
 

@@ -39,14 +39,24 @@ def _imu_gnss_poses(rec: ImuGnss, t_scans_ns: np.ndarray, pose_source: str) -> t
         raise ValueError("pose source 'oxts' needs an INS solution; a raw IMU and GNSS give 'filter' or 'smoother'")
     t0 = int(min(rec.t_imu_ns[0], rec.t_fix_ns[0]))
     fixes, notes = fixes_from_ros(rec.t_fix_ns, rec.lat_deg, rec.lon_deg, rec.alt_m, rec.cov_enu, rec.status, t0)
-    x, y, z = (float(v) for v in rec.lever_arm_m)
-    cfg = GnssInsConfig(lever_arm_b=(x, -y, -z))  # the IMU's forward-left-up axes -> the filter's FRD body axes
+    # the filter runs in the vehicle's axes (its alignment takes the heading of body x from the GNSS track): a
+    # rotated IMU's samples and lever arm are turned into them, its poses turned back (the IMU's origin stays
+    # the navigation point: T_vehicle<-imu is a rotation only)
+    R = np.eye(3) if rec.R_vehicle_imu is None else np.asarray(rec.R_vehicle_imu, dtype=float)
+    gyro, accel = np.asarray(rec.gyro, float) @ R.T, np.asarray(rec.accel, float) @ R.T
+    x, y, z = (float(v) for v in R @ np.asarray(rec.lever_arm_m, dtype=float))
+    cfg = GnssInsConfig(lever_arm_b=(x, -y, -z))  # the forward-left-up axes -> the filter's FRD body axes
     try:
-        run = run_gnss_ins(imu_from_ros(rec.t_imu_ns, rec.gyro, rec.accel, t0), fixes, cfg, rec.name)
+        run = run_gnss_ins(imu_from_ros(rec.t_imu_ns, gyro, accel, t0), fixes, cfg, rec.name)
     except NavigationError as exc:  # e.g. a track too short to align the heading: the input's problem
         raise InputFormatError(rec.name, str(exc)) from None
     res = poses_from_run(run, (np.asarray(t_scans_ns, dtype=np.int64) - t0) / 1e9, pose_source, t0_ns=t0)
-    return res.T_world_imu, notes + list(res.problems)
+    T = res.T_world_imu
+    if rec.R_vehicle_imu is not None:
+        T_vehicle_imu = np.eye(4)
+        T_vehicle_imu[:3, :3] = R
+        T = T @ T_vehicle_imu
+    return T, notes + list(res.problems)
 
 
 def scan_poses(

@@ -67,6 +67,8 @@ class ImuGnss:
     cov_enu: np.ndarray  # (F, 3, 3) m^2, NaN where the receiver gives none
     status: np.ndarray  # (F,) int, < 0: no fix (NavSatStatus)
     lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # IMU -> antenna in the IMU axes (x fwd, y left, z up)
+    # the IMU's mounting: vehicle (x forward, y left, z up) <- IMU axes (3x3); None: the IMU's axes are the vehicle's
+    R_vehicle_imu: np.ndarray | None = None
     name: str = "IMU + GNSS"  # where the records come from, for the reports
 
 
