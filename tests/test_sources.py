@@ -224,20 +224,13 @@ def test_a_pose_source_the_input_lacks_is_an_error_naming_what_it_has():
         scan_poses(nav, np.array([0, 1, 2]), "given", [], "/in")
 
 
-def test_a_raw_imu_and_gnss_give_smoother_poses_at_the_scan_times():
-    """ImuGnss records (a 100 Hz IMU in REP 103 axes, 5 Hz fixes with covariances) -> smoother poses at 10 Hz
-    scan times whose 1 s relative translations match the truth to a few cm (the fixes' own errors are 0.3 m)."""
-    import math
-
-    from adi_prep._testing.raw_gnss import raw_gnss_drive
-    from adi_prep.navigation.filter_records import position_scale_scalar
+def imu_gnss_record(d, t0: int):
+    """The ImuGnss record of a _testing.raw_gnss drive: REP 103 axes (FRD -> FLU), ENU covariances, stamps from t0."""
     from adi_prep.sources.record import ImuGnss
 
-    d = raw_gnss_drive(30.0, seed=3)
     flu = np.array([1.0, -1.0, -1.0])
-    t0 = 1_700_000_000_000_000_000
     enu = np.array([[0.0, 1, 0], [1, 0, 0], [0, 0, 1]])
-    rec = ImuGnss(
+    return ImuGnss(
         t0 + np.round(d.imu.t * 1e9).astype(np.int64),
         d.imu.w_b * flu,
         d.imu.f_b * flu,
@@ -249,6 +242,19 @@ def test_a_raw_imu_and_gnss_give_smoother_poses_at_the_scan_times():
         np.zeros(len(d.fixes.t), dtype=int),
         tuple(float(v) for v in d.lever_arm_b * flu),
     )
+
+
+def test_a_raw_imu_and_gnss_give_smoother_poses_at_the_scan_times():
+    """ImuGnss records (a 100 Hz IMU in REP 103 axes, 5 Hz fixes with covariances) -> smoother poses at 10 Hz
+    scan times whose 1 s relative translations match the truth to a few cm (the fixes' own errors are 0.3 m)."""
+    import math
+
+    from adi_prep._testing.raw_gnss import raw_gnss_drive
+    from adi_prep.navigation.filter_records import position_scale_scalar
+
+    d = raw_gnss_drive(30.0, seed=3)
+    t0 = 1_700_000_000_000_000_000
+    rec = imu_gnss_record(d, t0)
     t_scan = np.arange(8.0, 28.0, 0.1)
     T, _ = scan_poses(
         NavigationRecords(imu_gnss=rec), t0 + np.round(t_scan * 1e9).astype(np.int64), "smoother", [], "/bag"
@@ -300,25 +306,12 @@ def test_a_rotated_imu_gives_the_same_poses_once_its_mounting_is_known():
     import dataclasses
 
     from adi_prep._testing.raw_gnss import raw_gnss_drive
-    from adi_prep.sources.record import ImuGnss
 
     d = raw_gnss_drive(20.0, seed=4)
     flu = np.array([1.0, -1.0, -1.0])
     t0 = 1_700_000_000_000_000_000
-    enu = np.array([[0.0, 1, 0], [1, 0, 0], [0, 0, 1]])
     lever = d.lever_arm_b * flu
-    base = ImuGnss(
-        t0 + np.round(d.imu.t * 1e9).astype(np.int64),
-        d.imu.w_b * flu,
-        d.imu.f_b * flu,
-        t0 + np.round(d.fixes.t * 1e9).astype(np.int64),
-        np.degrees(d.fixes.pos[:, 0]),
-        np.degrees(d.fixes.pos[:, 1]),
-        d.fixes.pos[:, 2],
-        enu @ d.fixes.cov_neu @ enu.T,
-        np.zeros(len(d.fixes.t), dtype=int),
-        tuple(float(v) for v in lever),
-    )
+    base = imu_gnss_record(d, t0)
     R = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # vehicle <- IMU: upside down, turned 90 deg
     mounted = dataclasses.replace(
         base, gyro=base.gyro @ R, accel=base.accel @ R, lever_arm_m=tuple(R.T @ lever), R_vehicle_imu=R
