@@ -356,3 +356,19 @@ def test_predict_streams_a_bag_and_frames_selects_positions(world: dict, tmp_pat
     )
     assert r.exit_code == 1 and "options of --bag only" in r.output
     shutil.rmtree(out)
+
+
+def test_the_imus_mounting_is_read_against_the_vehicle_frame(world: dict) -> None:
+    """With a base_link -> imu_link transform in /tf_static the IMU record carries its rotation (vehicle <- IMU,
+    the filter then runs in the vehicle's axes: tests/test_sources.py); without one, none; another vehicle frame
+    name through the option."""
+    R = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, [0.3, 0.0, 0.9]
+    plain = BagSource(world["bags"]["mcap"])
+    assert plain.navigation().imu_gnss.R_vehicle_imu is None
+    for frame, options in (("base_link", {}), ("chassis", {"vehicle_frame": "chassis"})):
+        src = BagSource(world["bags"]["mcap"], **options)
+        imu = src.frame_ids["imu"]
+        src.transforms = [*plain.transforms, StaticTransform(frame, imu, T)]  # the cached /tf_static, extended
+        np.testing.assert_allclose(src.navigation().imu_gnss.R_vehicle_imu, R, atol=1e-12)
