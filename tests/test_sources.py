@@ -322,3 +322,31 @@ def test_a_rotated_imu_gives_the_same_poses_once_its_mounting_is_known():
     T_vehicle_imu = np.eye(4)
     T_vehicle_imu[:3, :3] = R
     np.testing.assert_allclose(T_i, T_v @ T_vehicle_imu, atol=1e-6)
+
+
+def test_pose_source_none_builds_each_frame_from_its_own_scan(drive, tmp_path, npy_kind, monkeypatch):
+    """An input without navigation records (the test's kind, its poses.npy removed) caches with --pose-source
+    none and the standard ADI: the ADI is the one of the same frames with poses (the standard ADI reads scan t
+    only), the depth target holds scan t alone (no more valid pixels than with t-1, t-2 aggregated), poses are
+    the identity; the temporal ADI is refused."""
+    folder = _as_npy_folder(drive, tmp_path / "npy")
+    r = CliRunner()
+    with_poses = tmp_path / "g.h5"
+    res = r.invoke(
+        main, ["cache", "--input", str(folder), "--out", str(with_poses), "--pose-source", "given", "--adi", "standard"]
+    )
+    assert res.exit_code == 0, res.output
+    (folder / "poses.npy").unlink()
+    monkeypatch.setattr(NpyFolder, "navigation", lambda self: NavigationRecords())  # no navigation now
+    alone = tmp_path / "n.h5"
+    res = r.invoke(
+        main, ["cache", "--input", str(folder), "--out", str(alone), "--pose-source", "none", "--adi", "standard"]
+    )
+    assert res.exit_code == 0, res.output
+    bad = r.invoke(main, ["cache", "--input", str(folder), "--out", str(tmp_path / "t.h5"), "--pose-source", "none"])
+    assert bad.exit_code != 0 and "the temporal ADI needs poses" in bad.output
+    with h5py.File(with_poses) as a, h5py.File(alone) as b:
+        assert np.array_equal(a["adi"][()], b["adi"][()])
+        va, vb = a["depth"][()] > 0, b["depth"][()] > 0
+        assert vb.sum() < va.sum() and not (vb & ~va).any()
+        assert np.array_equal(b["poses"][()], np.tile(np.eye(4), (N, 1, 1)))

@@ -35,7 +35,8 @@ def _adi_parameter_options() -> list[Callable]:
             default="smoother",
             show_default=True,
             help="Poses registering t-1, t-2 into frame t: INS/GNSS smoother, filter, the OXTS (INS) solution, "
-            "the synthetic drives' groundtruth/poses_imu.txt, or the poses the input carries (given).",
+            "the synthetic drives' groundtruth/poses_imu.txt, the poses the input carries (given), or none (an "
+            "input without navigation: --adi standard or plard, each frame from its own scan).",
         ),
         click.option(
             "--window", default=f"{d.window_h}x{d.window_w}", show_default=True, help="ADI window HxW in pixels (odd)."
@@ -136,7 +137,10 @@ def make_config(
             f"{window!r}: {exc}" if "window" in str(exc) or "x" in window else str(exc),
             param_hint="--window/--max-3d-dist/--adi-scale",
         ) from None
-    return PrepConfig(adi_mode=adi_mode, pose_source=pose_source, adi=adi, timestamp_fallback=timestamp_fallback)
+    try:
+        return PrepConfig(adi_mode=adi_mode, pose_source=pose_source, adi=adi, timestamp_fallback=timestamp_fallback)
+    except ValueError as exc:  # a combination of options that does not go together
+        raise click.UsageError(str(exc)) from None
 
 
 def run_options(

@@ -22,8 +22,10 @@ from adi_prep.sources.protocol import FrameReader
 from adi_prep.sources.record import CameraRecord
 
 #: smoother / filter: the INS/GNSS filter (RTS-smoothed or forward); oxts: an INS solution itself; groundtruth:
-#: the synthetic world's true poses; given: poses the input carries (a rig's poses.txt, a bag's odometry)
-POSE_SOURCES = ("smoother", "filter", "oxts", "groundtruth", "given")
+#: the synthetic world's true poses; given: poses the input carries (a rig's poses.txt, a bag's odometry);
+#: none: no poses (an input without navigation records): every frame from its own scan alone, the standard or
+#: PLARD ADI and single-scan depth / normal targets
+POSE_SOURCES = ("smoother", "filter", "oxts", "groundtruth", "given", "none")
 LAGS = (1, 2)
 
 
@@ -36,7 +38,7 @@ class PrepConfig:
     """Every parameter that changes the cache's content (stored as the cache's ``params``)."""
 
     adi_mode: Literal["temporal", "standard", "plard"] = "temporal"
-    pose_source: Literal["smoother", "filter", "oxts", "groundtruth", "given"] = "smoother"
+    pose_source: Literal["smoother", "filter", "oxts", "groundtruth", "given", "none"] = "smoother"
     # scan times when velodyne_points/timestamps.txt is bad: 'none' stops, 'oxts' takes the synced OXTS stamps
     # (readers.scan_times; a missing file always falls back to them, reported)
     timestamp_fallback: Literal["none", "oxts"] = "none"
@@ -52,6 +54,11 @@ class PrepConfig:
             raise ValueError(f"adi mode must be one of {ADI_MODES}, got {self.adi_mode!r}")
         if self.pose_source not in POSE_SOURCES:
             raise ValueError(f"pose source must be one of {POSE_SOURCES}, got {self.pose_source!r}")
+        if self.pose_source == "none" and self.adi_mode == "temporal":
+            raise ValueError(
+                "pose source 'none' registers no earlier scans: the temporal ADI needs poses (--adi standard or "
+                "plard take each frame's own scan alone)"
+            )
         if self.timestamp_fallback not in TIMESTAMP_FALLBACKS:
             raise ValueError(
                 f"timestamp fallback must be one of {TIMESTAMP_FALLBACKS}, got {self.timestamp_fallback!r}"

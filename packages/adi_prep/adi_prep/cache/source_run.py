@@ -104,7 +104,12 @@ def source_frame_jobs(
     jobs = []
     for slot, k in zip(slots, positions, strict=True):
         f = frames[k]
-        channels = _channels(frames, k, poses, calib.T_velo_imu) if f.scan is not None else []
+        if f.scan is None:
+            channels = []
+        elif config.pose_source == "none":  # no registration: the frame's own scan alone
+            channels = [[(f.scan, np.eye(4))]]
+        else:
+            channels = _channels(frames, k, poses, calib.T_velo_imu)
         jobs.append(
             FrameJob(
                 slot=slot,
@@ -118,6 +123,7 @@ def source_frame_jobs(
                 label=f.label if options.labels else None,
                 pose=None if poses is None else poses[k],
                 timestamp_ns=int(stamps[k]),
+                standard=config.pose_source == "none",
                 drive_image_size=options.image_size,
                 twists=None if twists is None else _job_twists(twists, channels),
                 scan_period_s=period,
@@ -189,7 +195,10 @@ def run_source(
         positions, shard_s = select_positions(len(refs), frames, options.shard, source.location)
         reader = source.reader()
         H, W = image_size(reader, refs[positions[0]].image)
-        poses, problems = source_poses(source, refs, config.pose_source)
+        if config.pose_source == "none":
+            poses, problems = None, source.problems()
+        else:
+            poses, problems = source_poses(source, refs, config.pose_source)
         jobs = source_frame_jobs(source, refs, positions, poses, config, JobOptions(image_size=(H, W), reader=reader))
         params = config.to_dict() | source.cache_params()
         attrs = source.cache_attrs()

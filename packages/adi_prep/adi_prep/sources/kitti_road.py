@@ -133,7 +133,10 @@ class _MappedDrives:
             if not refs:
                 raise InputFormatError(src.location, "the input has no frames")
             t = np.array([f.t_ns for f in refs], dtype=np.int64)
-            poses, probs = scan_poses(src.navigation(), t, self.run.pose_source, src.problems(), src.location)
+            if self.run.pose_source == "none":  # the frame's own scan alone: no registration, no poses
+                poses, probs = np.tile(np.eye(4), (len(refs), 1, 1)), src.problems()
+            else:
+                poses, probs = scan_poses(src.navigation(), t, self.run.pose_source, src.problems(), src.location)
             self.problems += [p for p in probs if p not in self.problems]
             self.drives[key] = (src, refs, poses)
         src, refs, poses = self.drives[key]
