@@ -350,3 +350,31 @@ def test_pose_source_none_builds_each_frame_from_its_own_scan(drive, tmp_path, n
         va, vb = a["depth"][()] > 0, b["depth"][()] > 0
         assert vb.sum() < va.sum() and not (vb & ~va).any()
         assert np.array_equal(b["poses"][()], np.tile(np.eye(4), (N, 1, 1)))
+
+
+def test_the_alignment_check_runs_on_any_source_with_the_drive_checks_residuals(drive, tmp_path, npy_kind):
+    """On a KITTI drive, the check through the source gives the drive check's residuals exactly (the OXTS
+    reference and the true poses, the same scans); on the test's own kind (given poses, no INS), the given poses
+    are the default reference and `align-check --input` writes its report."""
+    from adi_prep.geometry.alignment import AlignmentConfig
+    from adi_prep.geometry.drive_alignment import DriveCheck, check_drive
+    from adi_prep.readers.raw import RawDrive
+    from adi_prep.sources.alignment import check_source
+
+    gt = RawDrive(drive).groundtruth.poses_imu
+    cfg = AlignmentConfig(lags=(1,))
+    old, _ = check_drive(RawDrive(drive), DriveCheck(sources=(), given=(("groundtruth", gt),), config=cfg))
+    new, _ = check_source(KittiRawSource(drive), ["groundtruth"], "oxts", config=cfg)
+    for name in ("oxts", "groundtruth"):
+        np.testing.assert_array_equal(new.lags[1].residuals[name], old.lags[1].residuals[name])
+    folder = _as_npy_folder(drive, tmp_path / "npy")
+    res = CliRunner().invoke(
+        main, ["align-check", "--input", str(folder), "--out", str(tmp_path / "al"), "--source", "given"]
+    )
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "al" / "alignment.md").is_file()
+    assert json.loads((tmp_path / "al" / "alignment.json").read_text())["reference"] == "given"
+    bad = CliRunner().invoke(
+        main, ["align-check", "--input", str(folder), "--out", str(tmp_path / "b"), "--source", "smoother"]
+    )
+    assert bad.exit_code != 0 and "no 'smoother' poses" in bad.output and "Traceback" not in bad.output

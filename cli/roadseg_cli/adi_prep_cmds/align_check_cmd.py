@@ -39,7 +39,22 @@ def _frames(spec: str | None, n: int) -> list[int]:
 
 
 @click.command("align-check")
-@drive_option("Raw drive folder with velodyne_points/ and oxts/ (the scans are the check).")
+@drive_option("Raw drive folder with velodyne_points/ and oxts/ (the scans are the check).", required=False)
+@click.option(
+    "--input",
+    "input_path",
+    default=None,
+    type=click.Path(exists=True, path_type=Path),
+    help="Instead of --drive: any registered input (`adi-prep sources`): its scans and the pose sources it "
+    "gives (--source, --reference).",
+)
+@click.option("--kind", default=None, help="--input: its source kind [default: detected from the path].")
+@click.option(
+    "--reference",
+    default=None,
+    help="--input: the pose source every other is compared with (ratio 1) [default: oxts with an INS solution, "
+    "else the input's own poses, else smoother].",
+)
 @click.option(
     "--poses",
     "pose_files",
@@ -51,8 +66,9 @@ def _frames(spec: str | None, n: int) -> list[int]:
     "--source",
     "sources",
     multiple=True,
-    type=click.Choice(["filter", "smoother"]),
-    help="Also estimate this source here (default options). Repeatable; with no --poses and no --source: smoother.",
+    type=click.Choice(["filter", "smoother", "oxts", "given", "groundtruth"]),
+    help="Also estimate this source here (default options). Repeatable; with no --poses and no --source: smoother. "
+    "--drive takes filter and smoother; --input any its navigation records give.",
 )
 @click.option(
     "--out",
@@ -78,7 +94,10 @@ def _frames(spec: str | None, n: int) -> list[int]:
     "(pose errors show as colour fringes).",
 )
 def align_check(
-    drive_dir: Path,
+    drive_dir: Path | None,
+    input_path: Path | None,
+    kind: str | None,
+    reference: str | None,
     pose_files: tuple[str, ...],
     sources: tuple[str, ...],
     out_dir: Path,
@@ -87,20 +106,44 @@ def align_check(
     deskew: bool,
     adi_frames: str,
 ) -> None:
-    """Compare pose sources by how well they register the drive's scans t-1, t-2 into scan t (no ground truth).
+    """Compare pose sources by how well they register the scans t-1, t-2 into scan t (no ground truth), on a
+    raw drive or on any registered input.
 
-    The raw OXTS solution is always the reference (ratio 1); below 1 registers the scans better.
+    A drive's reference (ratio 1) is its raw OXTS solution; below 1 registers the scans better.
     """
-    from adi_prep.navigation.ins_gnss import NavigationError
-    from adi_prep.readers.errors import KittiFormatError
+    lag_list = _lags(lags)
+    if (drive_dir is None) == (input_path is None):
+        raise click.UsageError("give one of --drive and --input")
+    if input_path is not None:
+        if pose_files or adi_frames or deskew:
+            raise click.UsageError("--poses, --adi-frames and --deskew go with --drive")
+        _check_input(input_path, kind, sources or ("smoother",), reference, frames_spec, lag_list, out_dir)
+        return
+    assert drive_dir is not None
+    if reference is not None:
+        raise click.UsageError("--reference goes with --input (a drive's reference is its OXTS solution)")
+    if any(s not in ("filter", "smoother") for s in sources):
+        raise click.BadParameter("a drive estimates filter and smoother here", param_hint="--source")
+    _check_drive(drive_dir, _parse_poses(pose_files), sources, out_dir, frames_spec, lag_list, deskew, adi_frames)
 
+
+def _lags(lags: str) -> tuple[int, ...]:
+    """``--lags 1,2`` -> (1, 2) (click errors for other text or a lag below 1)."""
     try:
         lag_list = tuple(sorted({int(x) for x in lags.split(",") if x.strip()}))
     except ValueError:
         raise click.BadParameter(f"{lags!r}: expected integers such as 1,2", param_hint="--lags") from None
     if not lag_list or min(lag_list) < 1:
         raise click.BadParameter(f"{lags!r}: lags must be >= 1", param_hint="--lags")
-    files = _parse_poses(pose_files)
+    return lag_list
+
+
+def _check_drive(drive_dir: Path, files, sources, out_dir: Path, frames_spec, lag_list, deskew, adi_frames) -> None:
+    """`align-check --drive`: every refusal before any output exists, then the check and its report."""
+    from adi_prep.navigation.ins_gnss import NavigationError
+    from adi_prep.readers.errors import KittiFormatError
+    from adi_prep.readers.raw import RawDrive
+
     try:
         pictures = [int(x) for x in adi_frames.split(",") if x.strip()]
     except ValueError:
@@ -109,12 +152,9 @@ def align_check(
         ) from None
     if not drive_dir.is_dir():
         raise click.ClickException(f"{drive_dir}: no such folder")
-    from adi_prep.readers.errors import KittiFormatError as _BadDrive
-    from adi_prep.readers.raw import RawDrive
-
-    try:  # every refusal before any output exists
+    try:
         n_frames = len(RawDrive(drive_dir).frame_ids)
-    except (_BadDrive, FileNotFoundError) as exc:
+    except (KittiFormatError, FileNotFoundError) as exc:
         raise click.ClickException(str(exc)) from None
     _frames(frames_spec, n_frames)
     if any(not 0 <= f < n_frames for f in pictures):
@@ -183,3 +223,37 @@ def _pictures(drive_dir: Path, check, frames: list[int], out_dir: Path) -> dict[
         write_png(path, img)
         out[f"adi_{frame}"] = path
     return out
+
+
+def _check_input(path: Path, kind: str | None, sources, reference, frames_spec, lags, out_dir: Path) -> None:
+    """`align-check --input`: the check over any registered input (sources.alignment.check_source)."""
+    from adi_prep.geometry.alignment import AlignmentConfig
+    from adi_prep.geometry.alignment_report import markdown, write_report
+    from adi_prep.navigation.ins_gnss import NavigationError
+    from adi_prep.readers.errors import InputFormatError
+    from adi_prep.sources.alignment import check_source, default_reference
+    from adi_prep.sources.registry import open_source
+
+    try:
+        src = open_source(path, kind)
+        n = len(src.frames())
+        ref = reference or default_reference(src)
+    except (InputFormatError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from None
+    frames = _frames(frames_spec, n)
+    names = [s for s in sources if s != ref]
+    check_output(out_dir, "dir", "--out")
+    cfg = AlignmentConfig(lags=lags)
+    with output_locks(out_dir / "alignment"):
+        total = len(frames) * len(lags)
+        try:
+            with click.progressbar(length=total, label="aligning scan pairs", file=sys.stderr) as bar:
+                rep, problems = check_source(src, names, ref, frames, cfg, lambda: bar.update(1))
+        except (InputFormatError, NavigationError, ValueError) as exc:
+            raise click.ClickException(str(exc)) from None
+        title = f"{path.name} ({src.kind})"
+        paths = write_report(rep, out_dir, title)
+    for p in problems + rep.problems:
+        click.echo(f"warning: {p}", err=True)
+    click.echo(markdown(rep, title))
+    click.echo(f"report written to {paths['md']}")
