@@ -378,3 +378,25 @@ def test_the_alignment_check_runs_on_any_source_with_the_drive_checks_residuals(
         main, ["align-check", "--input", str(folder), "--out", str(tmp_path / "b"), "--source", "smoother"]
     )
     assert bad.exit_code != 0 and "no 'smoother' poses" in bad.output and "Traceback" not in bad.output
+
+
+def test_a_track_too_short_to_align_is_an_error_naming_the_input():
+    """A raw IMU and GNSS standing still: the filter cannot align its heading, and the error names the input's
+    records (no traceback from the navigation stage)."""
+    from adi_prep.sources.record import ImuGnss
+
+    t, tf = np.arange(0.0, 10.0, 0.01), np.arange(0.0, 10.0, 0.2)
+    rec = ImuGnss(
+        (t * 1e9).astype(np.int64),
+        np.zeros((len(t), 3)),
+        np.tile([0.0, 0.0, 9.81], (len(t), 1)),
+        (tf * 1e9).astype(np.int64),
+        np.full(len(tf), 48.0),
+        np.full(len(tf), 8.0),
+        np.full(len(tf), 100.0),
+        np.tile(np.eye(3) * 0.1, (len(tf), 1, 1)),
+        np.zeros(len(tf), dtype=int),
+        name="/data/rig: imu.csv + gnss.csv",
+    )
+    with pytest.raises(InputFormatError, match=r"^/data/rig: imu.csv \+ gnss.csv: GNSS: the track never moves 20"):
+        scan_poses(NavigationRecords(imu_gnss=rec), np.array([2_000_000_000]), "smoother", [], "/data/rig")
