@@ -16,10 +16,11 @@ from adi_prep.cache.compute import compute_frame
 from adi_prep.cache.inspect import describe_cache
 from adi_prep.cache.jobs import PrepConfig, RunOptions
 from adi_prep.cache.reader import read_frame
-from adi_prep.cache.source_run import run_source, source_frame_jobs, source_frames, source_poses
+from adi_prep.cache.source_run import run_source, source_frame_jobs, source_frames
 from adi_prep.cache.writer import CacheError, partial_path
 from adi_prep.readers import KittiFormatError, RawDrive, read_poses_txt
 from adi_prep.sources.kitti_raw import KittiRawSource
+from adi_prep.sources.poses import frame_poses
 
 N_FRAMES = 5
 
@@ -52,7 +53,7 @@ def drive_poses(drive: Path, source: str):
     """(source, frames, poses) of a raw drive for a pose source."""
     src = KittiRawSource(drive)
     refs = source_frames(src)
-    return src, refs, source_poses(src, refs, source)[0]
+    return src, refs, frame_poses(src, refs, source)[0]
 
 
 def drive_job(sp, k: int, cfg: PrepConfig):

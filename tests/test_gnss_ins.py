@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from adi_prep._testing.raw_gnss import raw_gnss_drive
+from adi_prep._testing.raw_gnss import position_errors, raw_gnss_drive, relative_rms
 from adi_prep.navigation.epochs import NavigationError
 from adi_prep.navigation.filter_records import position_scale_scalar
 from adi_prep.navigation.gnss_ins import (
@@ -48,19 +48,6 @@ def _config(drive, lever=None) -> GnssInsConfig:
     )
 
 
-def _errors(drive, t: np.ndarray, pos: np.ndarray) -> np.ndarray:
-    """(N, 3) north, east, up errors (m) of positions at times t against the truth."""
-    truth = np.stack([np.interp(t, drive.truth_t, drive.truth_pos[:, k]) for k in range(3)], -1)
-    return (pos - truth) * position_scale_scalar(float(truth[0, 0]), float(truth[0, 2]))
-
-
-def _relative_rms(t: np.ndarray, e: np.ndarray, dt: float = 1.0) -> float:
-    """RMS over all axes of the change of the error over dt: the relative-pose translation error."""
-    j = np.searchsorted(t, t + dt - 1e-6)
-    ok = j < len(t)
-    return float(np.sqrt(np.mean((e[j[ok]] - e[ok]) ** 2)))
-
-
 def test_levelling_and_euler_follow_groves() -> None:
     """A body at rest rolled 10 deg and pitched -5 deg measures f^b = -C_n^b g^n (levelling, Groves §5.6)."""
     from adi_prep.base.so3 import from_euler
@@ -76,12 +63,12 @@ def test_levelling_and_euler_follow_groves() -> None:
 def test_smoother_beats_fixes_and_filter_and_bridges_the_outage(drive) -> None:
     run = run_gnss_ins(drive.imu, drive.fixes, _config(drive))
     fs, ss = filter_solution(run), smoother_solution(run)
-    e_f, e_s = _errors(drive, fs.t, fs.pos), _errors(drive, ss.t, ss.pos)
+    e_f, e_s = position_errors(drive, fs.t, fs.pos), position_errors(drive, ss.t, ss.pos)
     fx = drive.fixes
     # the fixes hold the antenna, the solutions the IMU: compare the fixes' own errors at the antenna
     ant = np.stack([fx.pos[i] for i in range(len(fx.t))])
-    e_fix = _errors(drive, fx.t, ant)
-    rel_fix, rel_filter, rel_smooth = _relative_rms(fx.t, e_fix), _relative_rms(fs.t, e_f), _relative_rms(ss.t, e_s)
+    e_fix = position_errors(drive, fx.t, ant)
+    rel_fix, rel_filter, rel_smooth = relative_rms(fx.t, e_fix), relative_rms(fs.t, e_f), relative_rms(ss.t, e_s)
     # two independent fixes 1 s apart: sqrt(2) x the per-axis sigma, about 0.6 m RMS over the axes
     assert rel_fix == pytest.approx(math.sqrt(2 * np.mean(np.square(SIGMA))), rel=0.25)
     assert rel_smooth < rel_fix / 10 and rel_smooth < rel_filter / 3
@@ -97,8 +84,8 @@ def test_the_lever_arm_moves_the_height_by_its_own_size(drive) -> None:
     """Without the 1.2 m lever arm (antenna above the IMU) the solution's height is the antenna's: 1.2 m up."""
     wrong = smoother_solution(run_gnss_ins(drive.imu, drive.fixes, _config(drive, lever=(0.0, 0.0, 0.0))))
     right = smoother_solution(run_gnss_ins(drive.imu, drive.fixes, _config(drive)))
-    up_wrong = np.median(_errors(drive, wrong.t, wrong.pos)[:, 2])
-    up_right = np.median(_errors(drive, right.t, right.pos)[:, 2])
+    up_wrong = np.median(position_errors(drive, wrong.t, wrong.pos)[:, 2])
+    up_right = np.median(position_errors(drive, right.t, right.pos)[:, 2])
     assert up_wrong == pytest.approx(1.2, abs=0.15) and abs(up_right) < 0.1
 
 

@@ -106,9 +106,9 @@ def drive_jobs(loaded, inp: StreamInput, prep, bev: bool) -> tuple[list, float]:
             parse_frames,
             source_frame_jobs,
             source_frames,
-            source_poses,
         )
         from adi_prep.readers import KittiFormatError
+        from adi_prep.sources.poses import frame_poses
         from adi_prep.sources.registry import open_source
     except ImportError as exc:  # pragma: no cover - adi_prep is part of this repository
         raise click.ClickException(f"--drive / --bag need adi_prep's per-frame pipeline ({exc})") from exc
@@ -130,10 +130,7 @@ def drive_jobs(loaded, inp: StreamInput, prep, bev: bool) -> tuple[list, float]:
         if not positions:
             raise ValueError(f"--frames {inp.frames} selects none of its {len(refs)} frames")
         # standard ADI / RGB-only models need no registration of earlier scans: identity poses, standard jobs
-        if temporal:
-            poses, problems = source_poses(source, refs, prep.pose_source)
-        else:
-            poses, problems = np.tile(np.eye(4), (len(refs), 1, 1)), source.problems()
+        poses, problems = frame_poses(source, refs, prep.pose_source if temporal else "none")
         for p in dict.fromkeys(problems):
             click.echo(f"warning: {p}", err=True)
         pose_s = time.perf_counter() - t0

@@ -316,7 +316,7 @@ def _input_poses(path: Path, kind: str | None, source: str, out: Path, frames: s
     from adi_prep.navigation.ins_gnss import NavigationError
     from adi_prep.readers.errors import InputFormatError
     from adi_prep.readers.poses import write_poses_txt
-    from adi_prep.sources.poses import scan_poses
+    from adi_prep.sources.poses import frame_poses
     from adi_prep.sources.registry import open_source
 
     if not out.parent.is_dir():
@@ -327,8 +327,9 @@ def _input_poses(path: Path, kind: str | None, source: str, out: Path, frames: s
     with output_locks(out, times_path):
         try:
             src = open_source(path, kind)
-            t = np.array([f.t_ns for f in src.frames()], dtype=np.int64)
-            T, problems = scan_poses(src.navigation(), t, source, src.problems(), src.location)
+            refs = src.frames()
+            t = np.array([f.t_ns for f in refs], dtype=np.int64)
+            T, problems = frame_poses(src, refs, source)
         except (InputFormatError, NavigationError, ValueError) as exc:
             raise click.ClickException(str(exc)) from None
         keep = _selected(frames, len(T))

@@ -16,24 +16,9 @@ import numpy as np
 SIGMA = (0.3, 0.3, 0.6)
 
 
-def _errors(drive, t: np.ndarray, pos: np.ndarray) -> np.ndarray:
-    """(N, 3) north, east, up errors (m) of positions at times t against the drive's truth."""
-    from adi_prep.navigation.filter_records import position_scale_scalar
-
-    truth = np.stack([np.interp(t, drive.truth_t, drive.truth_pos[:, k]) for k in range(3)], -1)
-    return (pos - truth) * position_scale_scalar(float(truth[0, 0]), float(truth[0, 2]))
-
-
-def _relative_rms(t: np.ndarray, e: np.ndarray, dt: float = 1.0) -> float:
-    """RMS of the change of the error over dt."""
-    j = np.searchsorted(t, t + dt - 1e-6)
-    ok = j < len(t)
-    return float(np.sqrt(np.mean((e[j[ok]] - e[ok]) ** 2)))
-
-
 def bench_gnss(quick: bool = False) -> dict[str, Any]:
     """The table of the README's raw IMU + GNSS section."""
-    from adi_prep._testing.raw_gnss import raw_gnss_drive
+    from adi_prep._testing.raw_gnss import position_errors, raw_gnss_drive, relative_rms
     from adi_prep.navigation.gnss_ins import GnssInsConfig, run_gnss_ins
     from adi_prep.navigation.ins_gnss import filter_solution, smoother_solution
     from adi_prep.synth.motion_config import IMU_GRADES, MotionConfig
@@ -55,11 +40,11 @@ def bench_gnss(quick: bool = False) -> dict[str, Any]:
     filter_s = time.perf_counter() - t0
     out: dict[str, Any] = {"seconds": seconds, "outage_s": list(outage), "fix_sigma_neu_m": list(SIGMA)}
     fx = drive.fixes
-    out["fixes"] = {"relative_1s_rms_m": _relative_rms(fx.t, _errors(drive, fx.t, fx.pos))}
+    out["fixes"] = {"relative_1s_rms_m": relative_rms(fx.t, position_errors(drive, fx.t, fx.pos))}
     for name, sol in (("filter", filter_solution(run)), ("smoother", smoother_solution(run))):
-        e = _errors(drive, sol.t, sol.pos)
+        e = position_errors(drive, sol.t, sol.pos)
         inside = (sol.t > outage[0]) & (sol.t < outage[1])
-        out[name] = {"relative_1s_rms_m": _relative_rms(sol.t, e), "outage_max_m": float(np.abs(e[inside]).max())}
+        out[name] = {"relative_1s_rms_m": relative_rms(sol.t, e), "outage_max_m": float(np.abs(e[inside]).max())}
     d2 = [i.d2 for i in run.innovations if i.accepted]
     out["filter"]["mean_nis_per_dim"] = float(np.mean(d2) / 3.0)
     out["filter"]["seconds_per_imu_second"] = filter_s / seconds

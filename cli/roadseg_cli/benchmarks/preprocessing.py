@@ -24,11 +24,12 @@ from adi_prep.adi.multi import temporal_adi
 from adi_prep.adi.targets import point_normals
 from adi_prep.cache.compute import compute_frame
 from adi_prep.cache.jobs import PrepConfig, RunOptions
-from adi_prep.cache.source_run import run_source, source_frame_jobs, source_frames, source_poses
+from adi_prep.cache.source_run import run_source, source_frame_jobs, source_frames
 from adi_prep.cache.writer import CacheSpec, CacheWriter
 from adi_prep.geometry.projection import merge_projections, project_to_image, velo_to_image_matrix
 from adi_prep.readers import read_velodyne_bin
 from adi_prep.sources.kitti_raw import KittiRawSource
+from adi_prep.sources.poses import frame_poses
 
 
 def _checksum_cost(records: list, tmp_path: Path, H: int, W: int) -> dict[str, float]:
@@ -79,7 +80,7 @@ def bench_preprocessing(quick: bool) -> dict:
         drive = src.drive
         config = PrepConfig(pose_source="groundtruth")
         refs = source_frames(src)
-        poses, _ = source_poses(src, refs, "groundtruth")
+        poses, _ = frame_poses(src, refs, "groundtruth")
         jobs = source_frame_jobs(src, refs, range(len(refs)), poses, config)
         H, W = drive.image(0).shape[:2]
         per_frame = _stage_timings(jobs, config, tmp_path / "bench.h5", H, W)

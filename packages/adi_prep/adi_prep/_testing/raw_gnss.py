@@ -63,3 +63,18 @@ def raw_gnss_drive(
     ant = antenna_fixes(pos[idx], C[idx], lever, gnss_sigma_neu, np.random.default_rng([seed, 17]))
     cov = np.broadcast_to(np.diag(np.square(gnss_sigma_neu)), (len(idx), 3, 3)).copy()
     return RawGnssDrive(ImuSamples(t, f_b, w_b), GnssFixes(t[idx], ant, cov), t, pos, C, lever, outage, m)
+
+
+def position_errors(drive: RawGnssDrive, t: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """(N, 3) north, east, up errors (m) of positions (L, lambda rad, h m) at times t against the drive's truth."""
+    from adi_prep.navigation.filter_records import position_scale_scalar
+
+    truth = np.stack([np.interp(t, drive.truth_t, drive.truth_pos[:, k]) for k in range(3)], -1)
+    return (pos - truth) * position_scale_scalar(float(truth[0, 0]), float(truth[0, 2]))
+
+
+def relative_rms(t: np.ndarray, e: np.ndarray, dt: float = 1.0) -> float:
+    """RMS over all axes of the change of the error over dt: the relative-pose translation error."""
+    j = np.searchsorted(t, t + dt - 1e-6)
+    ok = j < len(t)
+    return float(np.sqrt(np.mean((e[j[ok]] - e[ok]) ** 2)))

@@ -54,6 +54,8 @@ class PrepConfig:
             raise ValueError(f"adi mode must be one of {ADI_MODES}, got {self.adi_mode!r}")
         if self.pose_source not in POSE_SOURCES:
             raise ValueError(f"pose source must be one of {POSE_SOURCES}, got {self.pose_source!r}")
+        if self.pose_source == "none" and self.deskew:
+            raise ValueError("pose source 'none' has no motion to deskew the scans with (--deskew needs poses)")
         if self.pose_source == "none" and self.adi_mode == "temporal":
             raise ValueError(
                 "pose source 'none' registers no earlier scans: the temporal ADI needs poses (--adi standard or "

@@ -28,7 +28,7 @@ from adi_prep.cache.writer import CacheSpec, CacheWriter
 from adi_prep.geometry.deskew import scan_twists
 from adi_prep.geometry.transforms import previous_scan_indices, relative_velo_transform
 from adi_prep.readers.errors import InputFormatError
-from adi_prep.sources.poses import scan_poses
+from adi_prep.sources.poses import frame_poses
 from adi_prep.sources.protocol import FrameReader, Source
 from adi_prep.sources.record import FrameRef
 
@@ -46,13 +46,6 @@ def parse_frames(spec: str | None, n: int) -> range:
     except ValueError:
         raise ValueError(f"--frames must be A:B with integers, got {spec!r}") from None
     return range(n)[slice(a, b)]
-
-
-def source_poses(source: Source, frames: list[FrameRef], pose_source: str) -> tuple[np.ndarray, list[str]]:
-    """T_world<-imu (N, 4, 4) of every frame of a source from ``pose_source`` and the problems met
-    (sources.poses.scan_poses; a bad input raises InputFormatError naming the file)."""
-    t = np.array([f.t_ns for f in frames], dtype=np.int64)
-    return scan_poses(source.navigation(), t, pose_source, source.problems(), source.location)
 
 
 def _channels(frames: list[FrameRef], k: int, poses: np.ndarray | None, T_lidar_imu: np.ndarray | None) -> list:
@@ -195,10 +188,7 @@ def run_source(
         positions, shard_s = select_positions(len(refs), frames, options.shard, source.location)
         reader = source.reader()
         H, W = image_size(reader, refs[positions[0]].image)
-        if config.pose_source == "none":
-            poses, problems = None, source.problems()
-        else:
-            poses, problems = source_poses(source, refs, config.pose_source)
+        poses, problems = frame_poses(source, refs, config.pose_source)
         jobs = source_frame_jobs(source, refs, positions, poses, config, JobOptions(image_size=(H, W), reader=reader))
         params = config.to_dict() | source.cache_params()
         attrs = source.cache_attrs()

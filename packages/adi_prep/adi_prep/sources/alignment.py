@@ -10,22 +10,9 @@ import numpy as np
 
 from adi_prep.geometry.alignment import AlignmentConfig, AlignmentReport, check_poses
 from adi_prep.readers.errors import InputFormatError
-from adi_prep.sources.poses import scan_poses
+from adi_prep.sources.poses import frame_poses
 from adi_prep.sources.protocol import Source
-
-
-def source_poses_by_name(source: Source, names: Sequence[str]) -> tuple[dict[str, np.ndarray], np.ndarray, list[str]]:
-    """{pose source: (N, 4, 4) T_world<-imu} of the source's frames for each name, their times (s from the first)
-    and the problems met (each name once)."""
-    frames = source.frames()
-    t_ns = np.array([f.t_ns for f in frames], dtype=np.int64)
-    nav = source.navigation()
-    poses, problems = {}, []
-    for name in dict.fromkeys(names):
-        T, probs = scan_poses(nav, t_ns, name, source.problems(), source.location)
-        poses[name] = T
-        problems += [p for p in probs if p not in problems]
-    return poses, (t_ns - t_ns[0]) / 1e9, problems
+from adi_prep.sources.record import NavigationRecords
 
 
 def default_reference(source: Source) -> str:
@@ -45,11 +32,11 @@ def speed_of(T_world_imu: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.hypot(*np.gradient(p, np.asarray(t, dtype=float), axis=0).T)
 
 
-def _speed(source: Source, T_reference: np.ndarray, t: np.ndarray) -> np.ndarray:
+def _speed(nav: NavigationRecords, T_reference: np.ndarray, t: np.ndarray) -> np.ndarray:
     """The horizontal speed at each frame that sorts the pairs into speed classes: an INS solution's own velocity
     at the scans where the input has one (as the drive check: position jitter at standstill is no speed), else
     from the reference poses."""
-    ins = source.navigation().ins
+    ins = nav.ins
     rec = None if ins is None else ins.records_at_scans
     if rec is not None and len(rec) == len(t):
         return np.hypot(np.asarray(rec["vn"], dtype=float), np.asarray(rec["ve"], dtype=float))
@@ -72,11 +59,18 @@ def check_source(
     refs = source.frames()
     if any(f.scan is None for f in refs):
         raise InputFormatError(source.location, "frames without a scan: the alignment check needs every scan")
-    poses, t, problems = source_poses_by_name(source, [reference, *names])
+    nav = source.navigation()  # read once (a bag's IMU and GNSS topics) for every pose source and the speed
+    poses: dict[str, np.ndarray] = {}
+    problems: list[str] = []
+    for name in dict.fromkeys([reference, *names]):
+        poses[name], probs = frame_poses(source, refs, name, nav)
+        problems += [p for p in probs if p not in problems]
+    t_ns = np.array([f.t_ns for f in refs], dtype=np.int64)
+    t = (t_ns - t_ns[0]) / 1e9
     reader = source.reader()
     scan = lru_cache(maxsize=8)(lambda i: reader.read_scan(str(refs[i].scan)))
     counts = [len(scan(i)) for i in range(len(refs))]  # full or partial scans (geometry.alignment.full_scans)
     chosen = list(range(len(refs))) if frames is None else [int(i) for i in frames if 0 <= int(i) < len(refs)]
-    speed = _speed(source, poses[reference], t)
+    speed = _speed(nav, poses[reference], t)
     rep = check_poses(scan, chosen, counts, poses, cam.T_lidar_imu, speed, reference, config, tick)
     return rep, problems

@@ -26,7 +26,7 @@ from adi_prep.readers.calib import RoadCalib
 from adi_prep.readers.errors import InputFormatError
 from adi_prep.readers.images import png_size
 from adi_prep.sources.kitti_raw import KittiFiles, KittiRawSource
-from adi_prep.sources.poses import scan_poses
+from adi_prep.sources.poses import frame_poses
 from adi_prep.sources.record import CameraRecord, FrameRef, FrameSet, FrameSetRun, SequenceContext, SetFrame
 
 ROAD_SPLITS = ("train", "val", "test")
@@ -132,11 +132,7 @@ class _MappedDrives:
             refs = src.frames()
             if not refs:
                 raise InputFormatError(src.location, "the input has no frames")
-            t = np.array([f.t_ns for f in refs], dtype=np.int64)
-            if self.run.pose_source == "none":  # the frame's own scan alone: no registration, no poses
-                poses, probs = np.tile(np.eye(4), (len(refs), 1, 1)), src.problems()
-            else:
-                poses, probs = scan_poses(src.navigation(), t, self.run.pose_source, src.problems(), src.location)
+            poses, probs = frame_poses(src, refs, self.run.pose_source)
             self.problems += [p for p in probs if p not in self.problems]
             self.drives[key] = (src, refs, poses)
         src, refs, poses = self.drives[key]

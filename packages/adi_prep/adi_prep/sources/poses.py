@@ -16,7 +16,8 @@ from adi_prep.navigation.epochs import NavigationError
 from adi_prep.navigation.ins_gnss import NavConfig
 from adi_prep.navigation.poses import MAX_EXTRAPOLATION_S, estimate_scan_poses, interpolate_poses, poses_from_run
 from adi_prep.readers.errors import InputFormatError
-from adi_prep.sources.record import GivenPoses, ImuGnss, NavigationRecords
+from adi_prep.sources.protocol import Source
+from adi_prep.sources.record import FrameRef, GivenPoses, ImuGnss, NavigationRecords
 
 ESTIMATED = ("oxts", "filter", "smoother")
 
@@ -105,3 +106,16 @@ def scan_poses(
     if len(T) != n:
         raise InputFormatError(where, f"{len(T)} poses from source {pose_source!r} for {n} scans")
     return T, problems
+
+
+def frame_poses(
+    source: Source, frames: list[FrameRef], pose_source: str, nav: NavigationRecords | None = None
+) -> tuple[np.ndarray, list[str]]:
+    """(N, 4, 4) T_world<-imu of a source's frames from ``pose_source`` and the problems met (scan_poses; ``nav``:
+    the source's navigation records when the caller has read them). Pose source 'none' gives identity poses and
+    the source's own problems: nothing is registered (cache.source_run takes each frame's own scan alone)."""
+    if pose_source == "none":
+        return np.tile(np.eye(4), (len(frames), 1, 1)), source.problems()
+    t = np.array([f.t_ns for f in frames], dtype=np.int64)
+    nav = source.navigation() if nav is None else nav
+    return scan_poses(nav, t, pose_source, source.problems(), source.location)
